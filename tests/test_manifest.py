@@ -1,0 +1,56 @@
+"""The extension we ship validates with Blender's own validator from the bpy wheel."""
+
+import subprocess
+import sys
+import tomllib
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tools"))
+import build_extension  # noqa: E402
+
+
+def _validator() -> Path:
+    import importlib.util
+
+    spec = importlib.util.find_spec("bpy")
+    if spec is None:
+        pytest.skip("the bpy wheel is not installed")
+    for parent in Path(spec.origin).parents:
+        found = sorted(parent.glob("*/scripts/addons_core/bl_pkg/cli/blender_ext.py"))
+        if found:
+            return found[-1]
+    raise AssertionError("bpy wheel has no blender_ext.py validator")
+
+
+def _validate(path: Path) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, str(_validator()), "validate", str(path)],
+                          capture_output=True, text=True, timeout=120)
+
+
+def test_manifest_fields_cover_blender_42_to_50():
+    m = tomllib.loads((ROOT / "blender_manifest.toml").read_text())
+    assert m["schema_version"] == "1.0.0" and m["type"] == "add-on"
+    assert m["blender_version_min"] == "4.2.0"
+    assert tuple(int(x) for x in m["blender_version_max"].split(".")) > (5, 0, 99)
+    assert len(m["tagline"]) <= 64 and m["tagline"][-1] not in ".!?"
+    assert {"files", "network"} <= set(m["permissions"])
+
+
+def test_built_extension_validates(tmp_path):
+    zip_path = build_extension.build_zip(tmp_path)
+    r = _validate(zip_path)
+    assert r.returncode == 0, r.stdout + r.stderr
+    folder = build_extension.assemble(tmp_path / "ext")
+    assert (folder / "ude_core" / "motion.py").is_file()
+    r = _validate(folder)
+    assert r.returncode == 0, r.stdout + r.stderr
+
+
+def test_validator_rejects_a_broken_manifest(tmp_path):
+    folder = build_extension.assemble(tmp_path / "ext")
+    text = (folder / "blender_manifest.toml").read_text().replace('blender_version_min = "4.2.0"', "")
+    (folder / "blender_manifest.toml").write_text(text)
+    assert _validate(folder).returncode != 0
