@@ -36,3 +36,7 @@ def atomic_output(path: str | os.PathLike) -> Iterator[Path]:
         os.replace(tmp_path, path)
     finally:
         tmp_path.unlink(missing_ok=True)
+
+
+class Cancelled(UDEError):
+    """The caller's cancel hook asked generation to stop."""

@@ -1,0 +1,105 @@
+"""The `ude` command: exit codes, one-line errors, no partial output."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from ude_core.cli import main
+from ude_core.motion import Motion
+
+
+def run(capsys, *args):
+    code = main([str(a) for a in args])
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+@pytest.fixture(scope="module")
+def model(tmp_path_factory):
+    path = tmp_path_factory.mktemp("m") / "bundle"
+    assert main(["init", str(path)]) == 0
+    return path
+
+
+def test_init_and_info_model(model, capsys):
+    code, out, _ = run(capsys, "info", "--model", model, "--json")
+    info = json.loads(out)
+    assert code == 0 and info["config"]["name"] == "default"
+    assert set(info["parameters"]) >= {"vq", "mate", "utt", "dmd"} and info["parameters_total"] > 1e6
+
+
+def test_info_paper_config_counts(capsys):
+    code, out, _ = run(capsys, "info", "--config", "paper", "--json")
+    params = json.loads(out)["parameters"]
+    assert code == 0 and 25e6 < params["utt"] < 31e6
+
+
+def test_generate_text_writes_npz_and_bvh(model, tmp_path, capsys):
+    code, out, err = run(capsys, "generate", "--model", model, "--text", "a person jumps", "--seconds", 2,
+                         "--out", tmp_path / "j.npz", "--samples", 2)
+    assert code == 0, err
+    a, b = Motion.load(tmp_path / "j-1.npz"), Motion.load(tmp_path / "j-2.npz")
+    assert a.num_frames == 40 and not np.array_equal(a.tokens, b.tokens)
+
+
+def test_generate_job_file(model, tmp_path, capsys):
+    (tmp_path / "job.toml").write_text('''
+seed = 4
+[[jobs]]
+out = "one.npz"
+[[jobs.segments]]
+kind = "text"
+prompt = "walk forward"
+seconds = 1.2
+[[jobs.segments]]
+kind = "text"
+prompt = "turn around"
+seconds = 0.8
+''')
+    code, _, err = run(capsys, "generate", "--model", model, "--job", tmp_path / "job.toml")
+    assert code == 0, err
+    m = Motion.load(tmp_path / "one.npz")
+    assert m.segments.tolist() == [[0, 24, 0], [24, 40, 0]]
+
+
+@pytest.mark.parametrize("args, message", [
+    (["generate", "--text", "   ", "--seconds", "2"], "empty prompt"),
+    (["generate", "--text", "x", "--seconds", "-3"], "positive"),
+    (["generate", "--text", "x", "--seconds", "0"], "positive"),
+    (["generate", "--audio", "/no/such.wav"], "such.wav"),
+    (["generate", "--job", "/no/job.toml"], "job.toml"),
+    (["generate"], "nothing to generate"),
+    (["generate", "--text", "x", "--out", "x.txt"], "x.txt"),
+    (["convert", "/no/file.bvh", "x.npz"], "file.bvh"),
+    (["convert", "a.npz", "b.obj"], "b.obj"),
+    (["info", "/no/file.npz"], "file.npz"),
+    (["generate", "--model", "/no/model", "--text", "x"], "/no/model"),
+])
+def test_bad_input_is_one_line_exit_2(model, args, message, capsys, tmp_path):
+    if "--model" not in args:
+        args = args[:1] + ["--model", str(model)] + args[1:] if args[0] == "generate" else args
+    code, out, err = run(capsys, *args)
+    assert code == 2
+    assert message in err and err.count("\n") == 1 and "Traceback" not in err
+
+
+def test_failed_generate_leaves_no_partial_file(model, tmp_path, capsys):
+    out = tmp_path / "keep.npz"
+    out.write_bytes(b"old")
+    code, _, _ = run(capsys, "generate", "--model", model, "--audio", tmp_path / "missing.wav", "--out", out)
+    assert code == 2 and out.read_bytes() == b"old" and sorted(p.name for p in tmp_path.iterdir()) == ["keep.npz"]
+
+
+def test_npz_convert_resamples(tmp_path, capsys):
+    Motion(20, np.zeros((21, 3)), np.zeros((21, 24, 3))).save(tmp_path / "a.npz")
+    code, _, _ = run(capsys, "convert", tmp_path / "a.npz", tmp_path / "b.npz", "--fps", 30)
+    assert code == 0 and Motion.load(tmp_path / "b.npz").num_frames == 31
+
+
+def test_console_script_runs_without_traceback(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "ude_core.cli", "info", str(tmp_path / "none.npz")],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and r.stderr.startswith("ude: error:") and "Traceback" not in r.stderr

@@ -1,0 +1,219 @@
+"""Gaussian diffusion (schedule, closed form, samplers) and the Diffusion Motion Decoder."""
+
+import math
+
+import pytest
+import torch
+
+from ude_core.config import DMDConfig, default_config, paper_config
+from ude_core.diffusion import GaussianDiffusion, SamplingCancelled
+from ude_core.dmd import DMD
+from ude_core.errors import UDEError
+
+D, K = 12, 32
+
+
+def gaussian_eps(mu: float, s: float, diff: GaussianDiffusion):
+    """The exact epsilon predictor for data x0 ~ N(mu, s^2): E[eps | x_t]."""
+    def eps_fn(x, t):
+        ab = diff.alpha_bar[t].to(x.dtype).view(-1, *([1] * (x.dim() - 1)))
+        return (1 - ab).sqrt() * (x - ab.sqrt() * mu) / (ab * s * s + 1 - ab)
+    return eps_fn
+
+
+def test_linear_schedule_and_alpha_bar():
+    diff = GaussianDiffusion(1000, "linear", 1e-4, 0.02)
+    assert diff.betas[0].item() == pytest.approx(1e-4) and diff.betas[-1].item() == pytest.approx(0.02)
+    assert torch.allclose(diff.alpha_bar, torch.cumprod(1 - diff.betas, 0))
+    assert diff.alpha_bar[-1].item() < 1e-4  # x_T is essentially pure noise
+    cos = GaussianDiffusion(100, "cosine")
+    assert (cos.betas > 0).all() and (cos.betas <= 0.999).all()
+    with pytest.raises(UDEError):
+        GaussianDiffusion(10, "quadratic")
+
+
+def test_q_sample_matches_the_markov_chain():
+    """Closed form q(x_t|x_0) against iterating q(x_t|x_{t-1}) step by step: analytically
+    (mean factor and variance recursions) and statistically (20k chains)."""
+    diff = GaussianDiffusion(1000)
+    mean_factor, var = 1.0, 0.0
+    for t in range(1000):
+        mean_factor *= math.sqrt(1 - diff.betas[t].item())
+        var = (1 - diff.betas[t].item()) * var + diff.betas[t].item()
+        if t in (0, 9, 99, 499, 999):
+            assert mean_factor == pytest.approx(diff.alpha_bar[t].sqrt().item(), rel=1e-9)
+            assert var == pytest.approx(1 - diff.alpha_bar[t].item(), rel=1e-9)
+
+    g = torch.Generator().manual_seed(0)
+    n, x0 = 20000, 1.5
+    x = torch.full((n,), x0, dtype=torch.float64)
+    checks = {}
+    for t in range(300):
+        b = diff.betas[t].item()
+        x = math.sqrt(1 - b) * x + math.sqrt(b) * torch.randn(n, generator=g, dtype=torch.float64)
+        if t in (9, 99, 299):
+            checks[t] = x.clone()
+    for t, chain in checks.items():
+        closed = diff.q_sample(torch.full((n,), x0, dtype=torch.float64), torch.full((n,), t),
+                               torch.randn(n, generator=g, dtype=torch.float64))
+        sd = math.sqrt(1 - diff.alpha_bar[t].item())
+        for sample in (chain, closed):
+            assert abs(sample.mean().item() - math.sqrt(diff.alpha_bar[t].item()) * x0) < 4 * sd / math.sqrt(n)
+            assert sample.std().item() == pytest.approx(sd, rel=0.03)
+
+
+def test_q_sample_uses_each_items_own_step():
+    diff = GaussianDiffusion(100)
+    x0, noise = torch.ones(3, 4, 2), torch.full((3, 4, 2), 2.0)
+    t = torch.tensor([0, 50, 99])
+    out = diff.q_sample(x0, t, noise)
+    for i in range(3):
+        ab = diff.alpha_bar[t[i]].item()
+        assert torch.allclose(out[i], torch.full((4, 2), math.sqrt(ab) + 2 * math.sqrt(1 - ab)))
+
+
+def test_training_loss_mask_ignores_masked_frames():
+    diff = GaussianDiffusion(100)
+    x0 = torch.randn(2, 8, 3)
+    mask = torch.zeros(2, 8, dtype=torch.bool)
+    mask[:, :5] = True
+    noise = torch.randn(2, 8, 3)
+    t = torch.tensor([3, 70])
+
+    def eps_fn(x, tt):  # exact on valid frames, garbage on the rest
+        out = noise.clone()
+        out[:, 5:] = 1e3
+        return out
+    assert diff.training_loss(eps_fn, x0, mask=mask, t=t, noise=noise).item() == 0.0
+    assert diff.training_loss(eps_fn, x0, t=t, noise=noise).item() > 1.0
+
+
+def test_ddim_timesteps_are_evenly_spaced():
+    diff = GaussianDiffusion(1000)
+    assert diff.ddim_timesteps(1000) == list(range(1000))
+    for steps in (1, 2, 7, 20, 333):
+        ts = diff.ddim_timesteps(steps)
+        assert len(ts) == steps and ts[-1] == 999 and len(set(ts)) == steps
+        if steps > 1:
+            assert ts[0] == 0 and max(b - a for a, b in zip(ts, ts[1:])) - min(b - a for a, b in zip(ts, ts[1:])) <= 1
+    with pytest.raises(UDEError):
+        diff.ddim_timesteps(1001)
+
+
+def test_ddim_with_all_steps_and_eta_one_is_ddpm():
+    diff = GaussianDiffusion(50, beta_end=0.2)
+    eps = gaussian_eps(0.7, 0.3, diff)
+    a = diff.ddpm_sample(eps, (64, 3), generator=torch.Generator().manual_seed(5), dtype=torch.float64)
+    b = diff.ddim_sample(eps, (64, 3), steps=50, eta=1.0, generator=torch.Generator().manual_seed(5),
+                         dtype=torch.float64)
+    assert torch.allclose(a, b, atol=1e-9)
+
+
+def test_samplers_are_deterministic_under_a_seed():
+    diff = GaussianDiffusion(100)
+    eps = gaussian_eps(0.0, 1.0, diff)
+    for run in (lambda s: diff.ddpm_sample(eps, (4, 5), generator=torch.Generator().manual_seed(s)),
+                lambda s: diff.ddim_sample(eps, (4, 5), steps=10, eta=0.5, generator=torch.Generator().manual_seed(s)),
+                lambda s: diff.ddim_sample(eps, (4, 5), steps=10, generator=torch.Generator().manual_seed(s))):
+        assert torch.equal(run(1), run(1))
+        assert not torch.equal(run(1), run(2))
+
+
+@pytest.mark.parametrize("sampler,steps,eta,rel", [
+    ("ddpm", 1000, None, 0.05),
+    ("ddim", 1000, 0.0, 0.05),
+    ("ddim", 1000, 1.0, 0.05),
+    ("ddim", 50, 0.0, 0.15),  # few DDIM steps shrink the spread a little (discretisation)
+])
+def test_samplers_recover_gaussian_data_with_the_exact_denoiser(sampler, steps, eta, rel):
+    diff = GaussianDiffusion(1000)
+    mu, s = 0.8, 0.25
+    eps = gaussian_eps(mu, s, diff)
+    g = torch.Generator().manual_seed(0)
+    if sampler == "ddpm":
+        x = diff.ddpm_sample(eps, (4000,), generator=g, dtype=torch.float64)
+    else:
+        x = diff.ddim_sample(eps, (4000,), steps=steps, eta=eta, generator=g, dtype=torch.float64)
+    assert x.mean().item() == pytest.approx(mu, abs=0.02)
+    assert x.std().item() == pytest.approx(s, rel=rel)
+
+
+def test_progress_and_cancel():
+    diff = GaussianDiffusion(100)
+    eps = gaussian_eps(0.0, 1.0, diff)
+    seen = []
+    diff.ddim_sample(eps, (2, 3), steps=7, progress=lambda i, n: seen.append((i, n)))
+    assert seen == [(i, 7) for i in range(1, 8)]
+    calls = []
+    with pytest.raises(SamplingCancelled):
+        diff.ddpm_sample(eps, (2, 3), cancel=lambda: calls.append(1) or len(calls) > 3)
+    assert len(calls) == 4
+
+
+# --- DMD --------------------------------------------------------------------------------
+def tiny_dmd():
+    cfg = DMDConfig(width=32, heads=2, ff=64, enc_layers=1, dec_layers=2, dropout=0.0, num_steps=100)
+    return DMD(cfg, D, K)
+
+
+@pytest.mark.parametrize("make", [paper_config, default_config])
+def test_dmd_shapes_of_both_presets(make):
+    torch.manual_seed(0)
+    cfg = make()
+    dmd = DMD(cfg.dmd, cfg.frame_dim, cfg.codebook_size).eval()
+    tokens = torch.randint(0, cfg.codebook_size, (2, 5))
+    with torch.no_grad():
+        eps = dmd(torch.randn(2, 20, cfg.frame_dim), torch.tensor([0, 999]), tokens)
+    assert eps.shape == (2, 20, cfg.frame_dim)
+
+
+def test_condition_is_cached_and_broadcasts():
+    torch.manual_seed(0)
+    dmd = tiny_dmd().eval()
+    tokens = torch.randint(0, K, (1, 6))
+    x = torch.randn(3, 24, D)
+    t = torch.tensor([1, 50, 99])
+    with torch.no_grad():
+        direct = dmd(x, t, tokens.expand(3, -1))
+        fn = dmd.eps_fn(tokens)  # one (1, N) condition serves three samples
+        assert torch.allclose(fn(x, t), direct, atol=1e-5)
+        other = dmd(x, t, (tokens + 1) % K)
+    assert not torch.allclose(other, direct, atol=1e-4)  # the tokens condition the output
+    with pytest.raises(UDEError):
+        dmd.condition(torch.full((1, 3), K))
+
+
+def test_dmd_sample_shape_and_seed():
+    torch.manual_seed(0)
+    dmd = tiny_dmd()
+    diff = GaussianDiffusion(100)
+    tokens = torch.randint(0, K, (2, 4))
+    a = dmd.sample(tokens, diff, num_samples=3, steps=5, generator=torch.Generator().manual_seed(0))
+    b = dmd.sample(tokens, diff, num_samples=3, steps=5, generator=torch.Generator().manual_seed(0))
+    assert a.shape == (6, 16, D) and torch.equal(a, b) and dmd.training
+
+
+def test_tiny_dmd_overfits_two_clips():
+    """Epsilon loss on a fixed set of (t, noise) falls at least 4x in 300 steps (~3 s)."""
+    torch.manual_seed(0)
+    dmd = tiny_dmd()
+    diff = GaussianDiffusion(100)
+    t_ = torch.linspace(0, 1, 32)
+    clips = torch.stack([torch.stack([torch.sin(2 * math.pi * (k + 1) * t_ + j) for j in range(D)], -1)
+                         for k in range(2)])
+    tokens = torch.randint(0, K, (2, 8))
+    g = torch.Generator().manual_seed(1)
+    t_fix, n_fix = torch.randint(0, 100, (64,), generator=g), torch.randn(64, 32, D, generator=g)
+
+    def held_out():
+        with torch.no_grad():
+            return diff.training_loss(lambda x, t: dmd(x, t, tokens.repeat(32, 1)), clips.repeat(32, 1, 1),
+                                      t=t_fix, noise=n_fix).item()
+    first = held_out()
+    opt = torch.optim.Adam(dmd.parameters(), 2e-3)
+    for _ in range(300):
+        loss = diff.training_loss(lambda x, t: dmd(x, t, tokens.repeat(8, 1)), clips.repeat(8, 1, 1))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert held_out() < first / 4

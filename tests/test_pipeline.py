@@ -1,0 +1,145 @@
+"""UDEPipeline end to end on a randomly initialised default model."""
+
+import numpy as np
+import pytest
+import soundfile as sf
+import torch
+
+from ude_core.bundle import init_bundle, load_bundle
+from ude_core.config import default_config
+from ude_core.errors import Cancelled, UDEError
+from ude_core.job import Options, Segment
+from ude_core.motion import KIND_AUDIO, KIND_TEXT
+from ude_core.pipeline import PREFIX_TOKENS, UDEPipeline
+
+
+@pytest.fixture(scope="module")
+def model_dir(tmp_path_factory):
+    path = tmp_path_factory.mktemp("model") / "ude"
+    init_bundle(path, default_config(), seed=0)
+    return path
+
+
+@pytest.fixture(scope="module")
+def pipe(model_dir):
+    return UDEPipeline.load(model_dir)
+
+
+@pytest.fixture(scope="module")
+def song(tmp_path_factory):
+    sr = 22050
+    t = np.arange(int(sr * 10.5)) / sr
+    y = 0.3 * np.sin(2 * np.pi * 440 * t) * (np.sin(2 * np.pi * 2 * t) > 0.5)  # 120 BPM pulses
+    path = tmp_path_factory.mktemp("audio") / "song.wav"
+    sf.write(path, np.stack([y, y], 1), sr)
+    return path
+
+
+def text(prompt="a person waves with the left hand", seconds=2.0):
+    return Segment("text", prompt=prompt, seconds=seconds)
+
+
+def test_text_gives_motion_of_the_asked_length(pipe):
+    (m,) = pipe.generate([text(seconds=2.0)])
+    assert m.fps == 20 and m.num_frames == 40 and len(m.tokens) == 10
+    assert m.segments.tolist() == [[0, 40, KIND_TEXT]]
+    assert m.texts == ["a person waves with the left hand"]
+    assert np.isfinite(m.poses).all() and np.isfinite(m.trans).all()
+
+
+def test_seed_is_deterministic_and_samples_differ(pipe):
+    a = pipe.generate([text()], Options(seed=7, samples=3))
+    b = pipe.generate([text()], Options(seed=7, samples=3))
+    c = pipe.generate([text()], Options(seed=8, samples=1))
+    for x, y in zip(a, b):
+        np.testing.assert_array_equal(x.tokens, y.tokens)
+        np.testing.assert_array_equal(x.poses, y.poses)
+    assert len({tuple(m.tokens) for m in a}) == 3
+    assert tuple(c[0].tokens) != tuple(a[0].tokens)
+
+
+def test_chained_segments_carry_the_8_token_prefix(pipe, song, monkeypatch):
+    seen = []
+    original = pipe.bundle.utt.sample
+
+    def spy(*args, prefix=None, **kw):
+        seen.append(None if prefix is None else prefix.clone())
+        return original(*args, prefix=prefix, **kw)
+
+    monkeypatch.setattr(pipe.bundle.utt, "sample", spy)
+    (m,) = pipe.generate([text(seconds=3.0), Segment("audio", path=str(song), start=0.5, end=4.5),
+                          text("someone walks backwards", seconds=2.0)], Options(seed=1))
+    assert m.segments.tolist() == [[0, 60, KIND_TEXT], [60, 140, KIND_AUDIO], [140, 180, KIND_TEXT]]
+    assert seen[0].shape[1] == 0
+    first, second = m.tokens[:15], m.tokens[15:35]
+    np.testing.assert_array_equal(seen[1][0].numpy(), first[-PREFIX_TOKENS:])
+    np.testing.assert_array_equal(seen[2][0].numpy(), second[-PREFIX_TOKENS:])
+
+
+def test_audio_length_follows_the_range(pipe, song):
+    (m,) = pipe.generate([Segment("audio", path=str(song), start=1.0, end=3.0)])
+    assert m.num_frames == 40 and m.segments.tolist() == [[0, 40, KIND_AUDIO]]
+
+
+def test_long_audio_slides_the_window(pipe, song, monkeypatch):
+    calls = []
+    original = pipe.bundle.utt.logits_for_next
+    monkeypatch.setattr(pipe.bundle.utt, "logits_for_next",
+                        lambda *a, **k: calls.append(a[3].shape[1]) or original(*a, **k))
+    (m,) = pipe.generate([Segment("audio", path=str(song))])
+    tokens = int(10.5 * 60) // 12
+    assert len(m.tokens) == tokens and m.num_frames == 4 * tokens
+    # the first window predicts 40 tokens at once, then one step per token with 39 of context
+    assert len(calls) == tokens - 40 and set(calls) == {39}
+
+
+def test_text_longer_than_the_block_slides(pipe):
+    (m,) = pipe.generate([text(seconds=40.0)], Options(seed=2))
+    assert len(m.tokens) == 200 and m.num_frames == 800
+
+
+def test_diffusion_decoder_is_seeded_and_diverse(pipe):
+    a = pipe.generate([text()], Options(seed=3, samples=2, decoder="dmd", steps=5))
+    b = pipe.generate([text()], Options(seed=3, samples=2, decoder="dmd", steps=5))
+    np.testing.assert_array_equal(a[0].poses, b[0].poses)
+    assert a[0].num_frames == 40
+    assert not np.allclose(a[0].poses, a[1].poses)
+
+
+def test_progress_and_cancel(pipe):
+    stages = []
+    pipe.generate([text()], progress=lambda stage, f: stages.append((stage, f)))
+    assert any("sampling" in s for s, _ in stages) and stages[-1] == ("decoding", 1.0)
+    assert all(0.0 <= f <= 1.0 for _, f in stages)
+    with pytest.raises(Cancelled):
+        pipe.generate([text()], cancel=lambda: True)
+
+
+@pytest.mark.parametrize("segments, message", [
+    ([], "no segments"),
+    ([Segment("text", prompt="  ", seconds=2)], "empty prompt"),
+    ([Segment("text", prompt="x", seconds=-1)], "positive"),
+    ([Segment("audio", path="/nonexistent/a.wav")], "a.wav"),
+])
+def test_bad_segments_are_one_line_errors(pipe, segments, message):
+    with pytest.raises(UDEError, match=message) as e:
+        pipe.generate(segments)
+    assert "\n" not in str(e.value)
+
+
+def test_audio_range_outside_the_file(pipe, song):
+    with pytest.raises(UDEError, match="song.wav"):
+        pipe.generate([Segment("audio", path=str(song), start=20, end=30)])
+
+
+def test_text_encoder_mismatch_is_a_clear_error(model_dir):
+    bundle = load_bundle(model_dir)
+    bundle.config.text_encoder = "clip-vit-b32"
+    pipe = UDEPipeline(bundle)
+    with pytest.raises(UDEError, match="clip"):
+        pipe.generate([text()])
+
+
+def test_missing_model_is_a_clear_error(tmp_path):
+    with pytest.raises(UDEError):
+        UDEPipeline.load(tmp_path / "nothing")

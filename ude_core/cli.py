@@ -1,0 +1,263 @@
+"""The `ude` command line.
+
+Every subcommand is a small function over the library; user errors (UDEError) become
+one line on stderr and exit status 2, never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from .errors import UDEError
+
+EXIT_USER_ERROR = 2
+
+
+def _motion_from(path: Path, fps: float | None):
+    from .motion import Motion
+
+    suffix = path.suffix.lower()
+    if suffix == ".bvh":
+        from .bvh import read_bvh
+        from .retarget import bvh_to_motion
+
+        motion = bvh_to_motion(read_bvh(path), fps=fps)
+    elif suffix == ".npz":
+        motion = Motion.load(path)
+    else:
+        raise UDEError(f"{path}: unknown motion format {suffix!r} (use .bvh or .npz)")
+    return motion
+
+
+def cmd_convert(a) -> int:
+    src, dst = Path(a.input), Path(a.output)
+    if dst.suffix.lower() not in (".bvh", ".npz"):
+        raise UDEError(f"{dst}: unknown output format {dst.suffix!r} (use .bvh or .npz)")
+    motion = _motion_from(src, a.source_fps)
+    if a.fps:
+        motion = motion.resample(a.fps)
+    if a.canonicalize:
+        motion = motion.canonicalize()
+    if dst.suffix.lower() == ".npz":
+        motion.save(dst)
+    else:
+        from .bvh import write_bvh
+        from .retarget import motion_to_bvh
+
+        write_bvh(dst, motion_to_bvh(motion))
+    print(f"{dst}: {motion.num_frames} frames at {motion.fps:g} fps ({motion.seconds:.2f} s)")
+    return 0
+
+
+def _describe_motion_file(path: Path) -> dict:
+    if path.suffix.lower() == ".bvh":
+        from .bvh import read_bvh
+        from .retarget import detect_mapping
+
+        bvh = read_bvh(path)
+        mapping = detect_mapping(bvh.names)
+        return {"file": str(path), "format": "bvh", "joints": len(bvh.names),
+                "channels": int(sum(len(c) for c in bvh.channels)), "frames": bvh.num_frames,
+                "fps": round(1.0 / bvh.frame_time, 4), "seconds": round(bvh.num_frames * bvh.frame_time, 3),
+                "smpl_mapping": {smpl: bvh.names[j] for smpl, j in mapping.items()}}
+    motion = _motion_from(path, None)
+    info = {"file": str(path), "format": "npz", "frames": motion.num_frames, "fps": motion.fps,
+            "seconds": round(motion.seconds, 3)}
+    if motion.tokens is not None:
+        info["tokens"] = int(len(motion.tokens))
+    if motion.segments is not None:
+        info["segments"] = motion.segments.tolist()
+    if motion.texts:
+        info["texts"] = motion.texts
+    return info
+
+
+def _describe_model(model: str | None, config_name: str | None) -> dict:
+    if model:
+        from .bundle import load_bundle
+
+        bundle = load_bundle(model)
+        config, modules = bundle.config, bundle.modules
+    else:
+        from .bundle import build_modules
+        from .config import config_by_name
+
+        config = config_by_name(config_name)
+        modules = build_modules(config)
+    from .bundle import count_parameters
+
+    params = {name: count_parameters(m) for name, m in modules.items()}
+    return {"model": model or config_name, "config": config.to_dict(), "parameters": params,
+            "parameters_total": sum(params.values())}
+
+
+def cmd_info(a) -> int:
+    if a.model or a.config:
+        info = _describe_model(a.model, a.config)
+    elif a.file:
+        info = _describe_motion_file(Path(a.file))
+    else:
+        raise UDEError("info needs a motion file, --model DIR or --config NAME")
+    if a.json:
+        print(json.dumps(info, indent=2))
+    else:
+        for key, value in info.items():
+            print(f"{key}: {value}")
+    return 0
+
+
+def _write_motions(motions, out: Path) -> list[Path]:
+    """Write each sample; several samples get -1, -2, ... before the suffix."""
+    paths = [out] if len(motions) == 1 else [out.with_name(f"{out.stem}-{i + 1}{out.suffix}")
+                                             for i in range(len(motions))]
+    for motion, path in zip(motions, paths):
+        if path.suffix.lower() == ".bvh":
+            from .bvh import write_bvh
+            from .retarget import motion_to_bvh
+
+            write_bvh(path, motion_to_bvh(motion))
+        else:
+            motion.save(path)
+    return paths
+
+
+def _jobs_from_args(a):
+    from .job import Job, Options, Segment, load_job_file
+
+    if a.job:
+        if a.text or a.audio:
+            raise UDEError("give either --job or --text/--audio, not both")
+        jobs = load_job_file(a.job)
+        for i, job in enumerate(jobs):
+            if job.extra:
+                raise UDEError(f"{a.job}: jobs[{i}]: unknown key(s) {', '.join(sorted(job.extra))}")
+        if a.out:
+            if len(jobs) > 1:
+                raise UDEError("--out names one file but the job file has several jobs (give each an `out`)")
+            jobs = [Job(jobs[0].segments, jobs[0].options, a.out)]
+        for i, job in enumerate(jobs):
+            if not job.out:
+                raise UDEError(f"{a.job}: jobs[{i}] has no `out` and no --out was given")
+        return jobs
+    segments = []
+    if a.text is not None:
+        segments.append(Segment("text", prompt=a.text, seconds=a.seconds))
+    if a.audio is not None:
+        segments.append(Segment("audio", path=a.audio, start=a.start, end=a.end))
+    if not segments:
+        raise UDEError("nothing to generate: give --text, --audio or --job")
+    options = Options(seed=a.seed, samples=a.samples, decoder=a.decoder, steps=a.steps,
+                      temperature=a.temperature, top_k=a.top_k, top_p=a.top_p)
+    return [Job(tuple(segments), options, a.out or "motion.npz")]
+
+
+def cmd_generate(a) -> int:
+    from .pipeline import UDEPipeline
+
+    jobs = _jobs_from_args(a)
+    for job in jobs:
+        if Path(job.out).suffix.lower() not in (".npz", ".bvh"):
+            raise UDEError(f"{job.out}: output must be .npz or .bvh")
+        for seg in job.segments:
+            seg.validate()
+    pipe = UDEPipeline.load(a.model, text_weights=a.text_weights)
+    with _progress_bar() as progress:
+        for job in jobs:
+            motions = pipe.generate(job.segments, job.options, progress=progress)
+            for path in _write_motions(motions, Path(job.out)):
+                print(f"{path}: {motions[0].num_frames} frames at {motions[0].fps:g} fps")
+    return 0
+
+
+class _progress_bar:
+    """A tqdm bar on stderr naming the stage (silent when stderr is not a terminal)."""
+
+    def __enter__(self):
+        from tqdm import tqdm
+
+        self.bar = tqdm(total=100, file=sys.stderr, disable=None, leave=False,
+                        bar_format="{desc}: {percentage:3.0f}%|{bar}| {elapsed}<{remaining}")
+        return self
+
+    def __call__(self, stage: str, fraction: float) -> None:
+        self.bar.set_description_str(stage, refresh=False)
+        self.bar.n = int(100 * min(max(fraction, 0.0), 1.0))
+        self.bar.refresh()
+
+    def __exit__(self, *exc):
+        self.bar.close()
+
+
+def cmd_init(a) -> int:
+    from .bundle import init_bundle
+    from .config import config_by_name
+
+    init_bundle(a.out, config_by_name(a.config), seed=a.seed)
+    print(f"{a.out}: randomly initialised '{a.config}' model")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="ude", description="UDE: text and music drive human motion.")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    c = sub.add_parser("convert", help="convert motion between .bvh and .npz")
+    c.add_argument("input")
+    c.add_argument("output")
+    c.add_argument("--fps", type=float, help="resample to this frame rate")
+    c.add_argument("--source-fps", type=float, help="override the frame rate a BVH claims")
+    c.add_argument("--canonicalize", action="store_true", help="face +Z, start at the origin, feet on the floor")
+    c.set_defaults(func=cmd_convert)
+
+    i = sub.add_parser("info", help="describe a motion file or a model")
+    i.add_argument("file", nargs="?")
+    i.add_argument("--model", help="a model bundle folder")
+    i.add_argument("--config", help="a configuration name (default, paper)")
+    i.add_argument("--json", action="store_true", help="print JSON")
+    i.set_defaults(func=cmd_info)
+
+    g = sub.add_parser("generate", help="generate motion from text, audio or a job file")
+    g.add_argument("--text", help="a prompt, e.g. 'a person waves with the left hand'")
+    g.add_argument("--seconds", type=float, default=4.0, help="length of the text segment (default 4)")
+    g.add_argument("--audio", help="a music file (wav, ogg, flac); after the text segment if both are given")
+    g.add_argument("--start", type=float, help="seconds into the audio file to start (default 0)")
+    g.add_argument("--end", type=float, help="seconds into the audio file to end (default: its end)")
+    g.add_argument("--job", help="a TOML job file with any list of segments")
+    g.add_argument("--seed", type=int, default=0)
+    g.add_argument("--samples", type=int, default=1, help="number of different motions")
+    g.add_argument("--decoder", choices=("vq", "dmd"), default="vq", help="vq: fast; dmd: diffusion, diverse")
+    g.add_argument("--steps", type=int, default=20, help="diffusion steps for --decoder dmd (1000 = full DDPM)")
+    g.add_argument("--temperature", type=float, default=1.0)
+    g.add_argument("--top-k", type=int)
+    g.add_argument("--top-p", type=float)
+    g.add_argument("--model", help="model bundle folder (default: the model shipped in assets/)")
+    g.add_argument("--text-weights", help="CLIP ViT-B/32 weights, for a model trained with CLIP")
+    g.add_argument("--out", help="output .npz or .bvh (default motion.npz)")
+    g.set_defaults(func=cmd_generate)
+
+    n = sub.add_parser("init", help="write a randomly initialised model bundle")
+    n.add_argument("out")
+    n.add_argument("--config", default="default", help="default or paper")
+    n.add_argument("--seed", type=int, default=0)
+    n.set_defaults(func=cmd_init)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    a = parser.parse_args(argv)
+    try:
+        return a.func(a)
+    except UDEError as e:
+        print(f"ude: error: {e}", file=sys.stderr)
+        return EXIT_USER_ERROR
+    except KeyboardInterrupt:
+        print("ude: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,138 @@
+"""Gaussian diffusion: noise schedule, training target and samplers, with no network.
+
+Like a diffusers scheduler, this knows nothing of the model: samplers take
+`eps_fn(x_t, t) -> eps` (t a (B,) long tensor of step indices 0..num_steps-1).
+Training predicts epsilon (paper Eq. 10). DDPM uses the fixed-small variance (the
+posterior variance beta~_t), as the authors' release; DDIM runs on any number of
+evenly spaced steps, and with steps = num_steps and eta = 1 it is the same sampler.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Callable
+
+import torch
+
+from .errors import Cancelled, UDEError
+
+EpsFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+SamplingCancelled = Cancelled  # raised when the caller's cancel() returns True
+
+
+class GaussianDiffusion:
+    def __init__(self, num_steps: int = 1000, schedule: str = "linear", beta_start: float = 1e-4,
+                 beta_end: float = 0.02):
+        if num_steps < 1:
+            raise UDEError(f"diffusion needs at least one step, got {num_steps}")
+        if schedule == "linear":
+            betas = torch.linspace(beta_start, beta_end, num_steps, dtype=torch.float64)
+        elif schedule == "cosine":  # Nichol & Dhariwal 2021
+            s = 0.008
+            u = torch.arange(num_steps + 1, dtype=torch.float64) / num_steps
+            f = torch.cos((u + s) / (1 + s) * math.pi / 2) ** 2
+            betas = (1 - f[1:] / f[:-1]).clamp(max=0.999)
+        else:
+            raise UDEError(f"unknown diffusion schedule {schedule!r} (linear or cosine)")
+        self.num_steps = num_steps
+        self.betas = betas
+        self.alphas = 1.0 - betas
+        self.alpha_bar = torch.cumprod(self.alphas, 0)
+        self.alpha_bar_prev = torch.cat([torch.ones(1, dtype=torch.float64), self.alpha_bar[:-1]])
+        self.posterior_variance = betas * (1 - self.alpha_bar_prev) / (1 - self.alpha_bar)
+
+    @classmethod
+    def from_config(cls, cfg) -> "GaussianDiffusion":
+        """From a DMDConfig."""
+        return cls(cfg.num_steps, cfg.schedule, cfg.beta_start, cfg.beta_end)
+
+    @staticmethod
+    def _at(values: torch.Tensor, t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """values[t] shaped to broadcast against x (B, ...)."""
+        v = values.to(x.device)[t.to(x.device)].to(x.dtype)
+        return v.view(-1, *([1] * (x.dim() - 1)))
+
+    # forward process and training ------------------------------------------------------
+    def q_sample(self, x0: torch.Tensor, t: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
+        """x_t ~ q(x_t | x_0) = N(sqrt(abar_t) x0, (1 - abar_t) I), paper Eq. 9."""
+        return self._at(self.alpha_bar.sqrt(), t, x0) * x0 + self._at((1 - self.alpha_bar).sqrt(), t, x0) * noise
+
+    def sample_timesteps(self, batch: int, generator=None, device=None) -> torch.Tensor:
+        return torch.randint(0, self.num_steps, (batch,), generator=generator, device=device)
+
+    def training_loss(self, eps_fn: EpsFn, x0: torch.Tensor, mask: torch.Tensor | None = None,
+                      t: torch.Tensor | None = None, noise: torch.Tensor | None = None,
+                      generator=None) -> torch.Tensor:
+        """Epsilon-prediction MSE; mask (B, T) True where a frame counts."""
+        if t is None:
+            t = self.sample_timesteps(x0.shape[0], generator, x0.device)
+        if noise is None:
+            noise = torch.randn(x0.shape, generator=generator, device=x0.device, dtype=x0.dtype)
+        err = (eps_fn(self.q_sample(x0, t, noise), t) - noise) ** 2
+        if mask is None:
+            return err.mean()
+        w = mask.to(err.dtype).view(*mask.shape, *([1] * (err.dim() - mask.dim()))).expand_as(err)
+        return (err * w).sum() / w.sum().clamp_min(1)
+
+    def predict_x0(self, x_t, t, eps):
+        ab = self._at(self.alpha_bar, t, x_t)
+        return (x_t - (1 - ab).sqrt() * eps) / ab.sqrt()
+
+    # samplers --------------------------------------------------------------------------
+    def ddpm_sample(self, eps_fn: EpsFn, shape, generator=None, device=None, dtype=torch.float32,
+                    progress: Callable[[int, int], None] | None = None,
+                    cancel: Callable[[], bool] | None = None, x_T: torch.Tensor | None = None) -> torch.Tensor:
+        """Ancestral sampling over all steps with the fixed-small variance."""
+        x = torch.randn(shape, generator=generator, device=device, dtype=dtype) if x_T is None else x_T.clone()
+        total = self.num_steps
+        for i, step in enumerate(reversed(range(total))):
+            if cancel is not None and cancel():
+                raise SamplingCancelled("generation cancelled")
+            t = torch.full((x.shape[0],), step, dtype=torch.long, device=x.device)
+            eps = eps_fn(x, t)
+            beta, ab = float(self.betas[step]), float(self.alpha_bar[step])
+            x = (x - beta / math.sqrt(1 - ab) * eps) / math.sqrt(1 - beta)
+            if step > 0:
+                noise = torch.randn(x.shape, generator=generator, device=x.device, dtype=x.dtype)
+                x = x + math.sqrt(float(self.posterior_variance[step])) * noise
+            if progress is not None:
+                progress(i + 1, total)
+        return x
+
+    def ddim_timesteps(self, steps: int) -> list[int]:
+        """`steps` evenly spaced step indices from 0 to num_steps - 1, ascending."""
+        if not 1 <= steps <= self.num_steps:
+            raise UDEError(f"DDIM steps must be in 1..{self.num_steps}, got {steps}")
+        if steps == 1:
+            return [self.num_steps - 1]
+        return sorted({round(i * (self.num_steps - 1) / (steps - 1)) for i in range(steps)})
+
+    def ddim_sample(self, eps_fn: EpsFn, shape, steps: int = 50, eta: float = 0.0, generator=None,
+                    device=None, dtype=torch.float32, progress: Callable[[int, int], None] | None = None,
+                    cancel: Callable[[], bool] | None = None, x_T: torch.Tensor | None = None) -> torch.Tensor:
+        """DDIM (Song et al. 2021); eta = 0 deterministic, eta = 1 DDPM-like noise."""
+        x = torch.randn(shape, generator=generator, device=device, dtype=dtype) if x_T is None else x_T.clone()
+        ts = self.ddim_timesteps(steps)[::-1]
+        for i, step in enumerate(ts):
+            if cancel is not None and cancel():
+                raise SamplingCancelled("generation cancelled")
+            t = torch.full((x.shape[0],), step, dtype=torch.long, device=x.device)
+            eps = eps_fn(x, t)
+            ab = float(self.alpha_bar[step])
+            ab_prev = float(self.alpha_bar[ts[i + 1]]) if i + 1 < len(ts) else 1.0
+            x0 = (x - math.sqrt(1 - ab) * eps) / math.sqrt(ab)
+            sigma = eta * math.sqrt((1 - ab_prev) / (1 - ab) * (1 - ab / ab_prev))
+            x = math.sqrt(ab_prev) * x0 + math.sqrt(max(1 - ab_prev - sigma ** 2, 0.0)) * eps
+            if sigma > 0:
+                x = x + sigma * torch.randn(x.shape, generator=generator, device=x.device, dtype=x.dtype)
+            if progress is not None:
+                progress(i + 1, len(ts))
+        return x
+
+    def sample(self, eps_fn: EpsFn, shape, sampler: str = "ddim", steps: int | None = None, **kw) -> torch.Tensor:
+        """Dispatch by name, as DMDConfig.sampler / sample_steps say."""
+        if sampler == "ddpm":
+            return self.ddpm_sample(eps_fn, shape, **kw)
+        if sampler == "ddim":
+            return self.ddim_sample(eps_fn, shape, steps or self.num_steps, **kw)
+        raise UDEError(f"unknown sampler {sampler!r} (ddpm or ddim)")

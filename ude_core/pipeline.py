@@ -1,0 +1,274 @@
+"""UDEPipeline: segments of text and audio in, SMPL-24 motion out.
+
+    condition --MATE--> global + sequence embedding --UTT--> motion tokens --VQ or DMD--> frames
+
+Segments are chained the way the paper's Fig. 8 does it: every segment after the first
+starts its token sampling from the last `PREFIX_TOKENS` tokens of the one before, so one
+token sequence runs through the whole job and the transitions are the model's own.
+
+Audio is followed with the authors' sliding window: an 8 s window (480 audio frames)
+predicts its first tokens at once, then the window slides one token (12 audio frames)
+at a time and each step predicts one more token from the latest window. Token slot s
+always sees the audio of slots s-39..s; the slots a prefix occupies before the music
+starts hear silence (the mean audio feature), so tokens and music stay aligned.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+
+from . import features as feats
+from .errors import Cancelled, UDEError
+from .job import Options, Segment
+from .motion import KIND_AUDIO, KIND_TEXT, Motion
+
+PREFIX_TOKENS = 8  # the paper's text-then-audio transition
+MODEL_ENV = "UDE_MODEL"
+DEFAULT_MODEL_NAME = "ude-default"
+ProgressFn = Callable[[str, float], None]
+CancelFn = Callable[[], bool]
+
+
+def default_model_dir() -> Path | None:
+    """The shipped model: $UDE_MODEL, else assets/ude-default beside the engine."""
+    if os.environ.get(MODEL_ENV):
+        return Path(os.environ[MODEL_ENV])
+    here = Path(__file__).resolve().parent
+    # repository checkout: <repo>/assets; Blender extension: <ext>/assets beside ude_core
+    for root in (here.parent, here):
+        candidate = root / "assets" / DEFAULT_MODEL_NAME
+        if (candidate / "config.json").is_file():
+            return candidate
+    return None
+
+
+@dataclass
+class _Context:
+    """Per-call state handed down to the sampling and decoding steps."""
+
+    options: Options
+    generator: "object"  # torch.Generator
+    progress: ProgressFn
+    cancel: CancelFn
+
+    def check(self):
+        if self.cancel():
+            raise Cancelled("generation cancelled")
+
+
+class UDEPipeline:
+    def __init__(self, bundle, text_encoder=None, text_weights: str | None = None):
+        self.bundle = bundle
+        self.config = bundle.config
+        self.frame_repr = {75: "ude75", 147: "rot6d"}.get(self.config.frame_dim)
+        if self.frame_repr is None:
+            raise UDEError(f"model frame size {self.config.frame_dim} matches no known frame layout")
+        self._text_encoder = text_encoder
+        self._text_weights = text_weights
+        for m in bundle.modules.values():
+            m.eval()
+
+    @classmethod
+    def load(cls, model_dir: str | os.PathLike | None = None, text_weights: str | None = None) -> "UDEPipeline":
+        """Load a bundle (default: the shipped model); `text_weights` is a CLIP file if the
+        model was trained with CLIP's text tower."""
+        from .bundle import load_bundle
+
+        path = Path(model_dir) if model_dir else default_model_dir()
+        if path is None:
+            raise UDEError("no model given and no built-in model found in assets/ "
+                           f"(set --model or {MODEL_ENV}, or make one with `ude init`)")
+        return cls(load_bundle(path), text_weights=text_weights)
+
+    # --- front ends -------------------------------------------------------------------
+    @property
+    def text_encoder(self):
+        if self._text_encoder is None:
+            from .text import load_text_encoder
+
+            self._text_encoder = load_text_encoder(self.config.text_encoder, self._text_weights)
+        from .text import check_encoder
+
+        check_encoder(self.config.text_encoder, self._text_encoder)
+        return self._text_encoder
+
+    def _stat(self, name: str, dim: int):
+        import torch
+
+        value = self.bundle.stats.get(name)
+        if value is None:
+            return torch.zeros(dim) if name.endswith("mean") else torch.ones(dim)
+        return value.float()
+
+    def _encode_text(self, prompt: str, batch: int):
+        import torch
+
+        hidden, mask = self.text_encoder.encode([prompt])
+        with torch.inference_mode():
+            glob, seq, mask = self.bundle.mate(hidden.float(), mask, "text")
+        return glob.expand(batch, -1), seq.expand(batch, -1, -1), mask.expand(batch, -1)
+
+    def _audio_features(self, seg: Segment):
+        import torch
+
+        from .audio import features_from_file
+
+        raw = features_from_file(seg.path, seg.start, seg.end)
+        mean = self._stat("audio_mean", raw.shape[1])
+        std = self._stat("audio_std", raw.shape[1])
+        return (torch.from_numpy(np.ascontiguousarray(raw)).float() - mean) / std
+
+    # --- token sampling ---------------------------------------------------------------
+    def _sample_kw(self, ctx: _Context) -> dict:
+        o = ctx.options
+        return dict(temperature=o.temperature, top_k=o.top_k, top_p=o.top_p, generator=ctx.generator)
+
+    def _text_tokens(self, seg: Segment, prefix, ctx: _Context, batch: int):
+        """Tokens for a text segment; beyond the UTT's block, slide with half a block of context."""
+        import torch
+
+        utt = self.bundle.utt
+        n = max(1, round(seg.seconds * self.config.fps / self.config.downsample))
+        glob, seq, mask = self._encode_text(seg.prompt, batch)
+        z = utt.draw_noise(batch, ctx.generator)
+        block, context = utt.cfg.block_size, utt.cfg.block_size // 2
+        tail = torch.zeros(batch, 0, dtype=torch.long) if prefix is None else prefix
+        new, done = [], 0
+        while done < n:
+            ctx.check()
+            ctx.progress("sampling tokens", done / n)
+            step = min(n - done, block - tail.shape[1])
+            with torch.inference_mode():
+                out = utt.sample(glob, seq, mask, step, prefix=tail, z=z, **self._sample_kw(ctx))
+            new.append(out[:, tail.shape[1]:])
+            done += step
+            tail = out[:, -context:]
+        return torch.cat(new, dim=1)
+
+    def _audio_tokens(self, seg: Segment, prefix, ctx: _Context, batch: int):
+        """The authors' sliding window, see the module docstring."""
+        import torch
+
+        from .utt import sample_logits
+
+        cfg, utt, mate = self.config, self.bundle.utt, self.bundle.mate
+        per, win = cfg.audio_per_token, cfg.window_tokens
+        audio = self._audio_features(seg)
+        n = audio.shape[0] // per
+        if n < 1:
+            raise UDEError(f"{seg.path}: audio range is shorter than one motion token "
+                           f"({per / cfg.audio_fps:.2f} s)")
+        p = 0 if prefix is None else prefix.shape[1]
+        audio = torch.cat([audio.new_zeros(p * per, audio.shape[1]), audio[: n * per]])
+        slots = p + n
+        z = utt.draw_noise(batch, ctx.generator)
+        kw = self._sample_kw(ctx)
+
+        def encode(first_slot: int, count: int):
+            window = audio[first_slot * per:(first_slot + count) * per][None]
+            glob, seq, mask = mate(window, None, "audio")
+            return glob.expand(batch, -1), seq.expand(batch, -1, -1), mask.expand(batch, -1)
+
+        with torch.inference_mode():
+            first = min(win, slots)
+            tokens = utt.sample(*encode(0, first), first - p, prefix=prefix, z=z, **kw)
+            for s in range(first, slots):
+                ctx.check()
+                ctx.progress("sampling tokens", (s - p) / n)
+                logits = utt.logits_for_next(*encode(s - win + 1, win), tokens[:, -(win - 1):], z=z)
+                tokens = torch.cat([tokens, sample_logits(logits, **kw)[:, None]], dim=1)
+        return tokens[:, p:]
+
+    # --- decoding -----------------------------------------------------------------------
+    def _decode(self, tokens, ctx: _Context):
+        """Tokens (B, N) -> normalised frames (B, 4N, D), window by window with cross-fades,
+        because both decoders were trained on 8 s windows."""
+        import torch
+
+        win = self.config.window_tokens
+        overlap = PREFIX_TOKENS
+        n = tokens.shape[1]
+        starts = [0] if n <= win else list(range(0, n - win, win - overlap)) + [n - win]
+        d = self.config.downsample
+        out = None
+        weight = torch.zeros(n * d)
+        for i, s in enumerate(starts):
+            ctx.check()
+            ctx.progress("decoding", i / len(starts))
+            piece = self._decode_window(tokens[:, s:s + win], ctx)
+            ramp = torch.ones(piece.shape[1])
+            fade = overlap * d
+            if s > 0:
+                ramp[:fade] = torch.linspace(0, 1, fade + 2)[1:-1]
+            if s + win < n:
+                ramp[-fade:] = torch.linspace(1, 0, fade + 2)[1:-1]
+            if out is None:
+                out = piece.new_zeros(piece.shape[0], n * d, piece.shape[2])
+            out[:, s * d:s * d + piece.shape[1]] += piece * ramp[None, :, None]
+            weight[s * d:s * d + piece.shape[1]] += ramp
+        return out / weight[None, :, None]
+
+    def _decode_window(self, tokens, ctx: _Context):
+        import torch
+
+        o = ctx.options
+        with torch.inference_mode():
+            if o.decoder == "vq":
+                return self.bundle.vq.decode(tokens)
+            dmd, diffusion = self.bundle.dmd, self.bundle.diffusion()
+            shape = (tokens.shape[0], tokens.shape[1] * self.config.downsample, self.config.frame_dim)
+            common = dict(generator=ctx.generator, cancel=ctx.cancel)
+            if o.steps >= diffusion.num_steps:
+                return diffusion.ddpm_sample(dmd.eps_fn(tokens), shape, **common)
+            return diffusion.ddim_sample(dmd.eps_fn(tokens), shape, steps=o.steps, **common)
+
+    # --- the whole job ------------------------------------------------------------------
+    def generate(self, segments: Sequence[Segment], options: Options | None = None,
+                 progress: ProgressFn | None = None, cancel: CancelFn | None = None) -> list[Motion]:
+        """One Motion per sample (options.samples), with tokens, segments and texts filled in."""
+        import torch
+
+        options = (options or Options()).validate()
+        segments = [s.validate(f"segment {i + 1}") for i, s in enumerate(segments)]
+        if not segments:
+            raise UDEError("nothing to generate: no segments given")
+        generator = torch.Generator().manual_seed(int(options.seed))
+        ctx = _Context(options, generator, progress or (lambda stage, fraction: None), cancel or (lambda: False))
+        b = options.samples
+        pieces, spans, prefix = [], [], None
+        for i, seg in enumerate(segments):
+            ctx.progress(f"segment {i + 1}/{len(segments)}: {seg.kind}", 0.0)
+            fn = self._text_tokens if seg.kind == "text" else self._audio_tokens
+            toks = fn(seg, prefix, ctx, b)
+            pieces.append(toks)
+            spans.append((sum(p.shape[1] for p in pieces[:-1]), sum(p.shape[1] for p in pieces),
+                          KIND_TEXT if seg.kind == "text" else KIND_AUDIO))
+            prefix = toks[:, -PREFIX_TOKENS:]
+        tokens = torch.cat(pieces, dim=1)
+        frames = self._decode(tokens, ctx)
+        ctx.progress("decoding", 1.0)
+        mean = self._stat("motion_mean", self.config.frame_dim)
+        std = self._stat("motion_std", self.config.frame_dim)
+        frames = (frames * std + mean).numpy()
+        d = self.config.downsample
+        seg_frames = np.array([(a * d, e * d, k) for a, e, k in spans], dtype=np.int64)
+        texts = [s.prompt if s.kind == "text" else Path(s.path).name for s in segments]
+        motions = []
+        for j in range(b):
+            m = feats.decode(frames[j], self.frame_repr, fps=self.config.fps)
+            m.tokens, m.segments, m.texts = tokens[j].numpy(), seg_frames, texts
+            motions.append(m)
+        return motions
+
+    # --- conveniences -----------------------------------------------------------------
+    def text(self, prompt: str, seconds: float = 4.0, **options) -> list[Motion]:
+        return self.generate([Segment("text", prompt=prompt, seconds=seconds)], Options(**options))
+
+    def audio(self, path: str, start: float | None = None, end: float | None = None, **options) -> list[Motion]:
+        return self.generate([Segment("audio", path=str(path), start=start, end=end)], Options(**options))
+
