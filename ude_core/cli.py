@@ -58,7 +58,7 @@ def _describe_motion_file(path: Path) -> dict:
         from .retarget import detect_mapping
 
         bvh = read_bvh(path)
-        mapping = detect_mapping(bvh.names)
+        mapping = detect_mapping(bvh.names, bvh.parents, bvh.offsets)
         return {"file": str(path), "format": "bvh", "joints": len(bvh.names),
                 "channels": int(sum(len(c) for c in bvh.channels)), "frames": bvh.num_frames,
                 "fps": round(1.0 / bvh.frame_time, 4), "seconds": round(bvh.num_frames * bvh.frame_time, 3),
