@@ -243,6 +243,10 @@ def build_parser() -> argparse.ArgumentParser:
     n.add_argument("--config", default="default", help="default or paper")
     n.add_argument("--seed", type=int, default=0)
     n.set_defaults(func=cmd_init)
+
+    from .eval import add_eval_parser
+
+    add_eval_parser(sub)
     return p
 
 
