@@ -32,6 +32,9 @@ def assemble(dest: Path) -> Path:
     presets = ROOT / "assets" / "rig_presets"
     if presets.is_dir():
         shutil.copytree(presets, dest / "rig_presets", ignore=IGNORE)
+    model = ROOT / "assets" / "ude-default"  # pipeline.default_model_dir looks for it here
+    if (model / "config.json").is_file():
+        shutil.copytree(model, dest / "assets" / "ude-default", ignore=IGNORE)
     return dest
 
 

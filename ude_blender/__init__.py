@@ -2,16 +2,29 @@
 
 The engine (`ude_core`) never touches bpy; this package is the thin Blender layer
 over it. Each module owns a `classes` tuple and its own register/unregister.
+
+Pure modules (no bpy; unit-tested directly): engine, retarget, mapping, smpl_rig,
+smpl_body, timeline, worker. Blender modules: blender_rig, keys, sequencer, apply, props,
+ops, ui, prefs, and batch (`python -m ude_blender.batch`, headless).
 """
 
 _modules: tuple = ()
 
 
+def _load():
+    global _modules
+    if not _modules:
+        from . import ops, prefs, props, ui
+
+        _modules = (props, prefs, ops, ui)
+    return _modules
+
+
 def register():
-    for m in _modules:
+    for m in _load():
         m.register()
 
 
 def unregister():
-    for m in reversed(_modules):
+    for m in reversed(_load()):
         m.unregister()

@@ -120,7 +120,9 @@ class Bundle:
 # saving --------------------------------------------------------------------------------
 def _check_module(name: str, module: nn.Module, config: UDEConfig) -> None:
     """A module saved into a bundle must be exactly what its config.json rebuilds."""
-    with torch.device("meta"):
+    # Built for real, not on the meta device: under meta, torch imports triton, whose
+    # LLVM clashes with Mesa's inside Blender after a render and crashes the process.
+    with torch.random.fork_rng(devices=[]):  # the caller's random state is left alone
         want = build_module(name, config).state_dict()
     have = module.state_dict()
     bad = sorted(set(want) ^ set(have)) or [k for k in want if want[k].shape != have[k].shape]

@@ -180,11 +180,10 @@ class ClipTextEncoder(TextEncoder):
         import torch
 
         state = _text_state_dict(Path(weights_path))
-        # Built on the meta device: random init of 150 M parameters would be wasted work,
-        # the text weights are assigned from the file and the vision tower is dropped.
-        with torch.device("meta"):
-            model = open_clip.create_model("ViT-B-32", pretrained=None, quick_gelu=quick_gelu,
-                                           device="meta")
+        # Built on the CPU, not the meta device (which would save the random init): under
+        # meta, torch imports triton, whose LLVM clashes with Mesa's inside Blender. The
+        # text weights are assigned from the file and the vision tower is dropped.
+        model = open_clip.create_model("ViT-B-32", pretrained=None, quick_gelu=quick_gelu)
         wanted = {k for k in model.state_dict() if k.split(".")[0] in _TEXT_PARTS}
         missing = sorted(wanted - state.keys())
         if missing:
@@ -199,12 +198,10 @@ class ClipTextEncoder(TextEncoder):
         self.positional_embedding = model.positional_embedding
         self.transformer = model.transformer
         self.ln_final = model.ln_final
-        # open_clip's causal mask (a non-persistent buffer, so still on meta): -inf above
-        # the diagonal, what TextTransformer.build_causal_mask makes.
+        # open_clip's causal mask (a non-persistent buffer): -inf above the diagonal,
+        # what TextTransformer.build_causal_mask makes.
         self.attn_mask = torch.full((self.max_tokens, self.max_tokens), float("-inf")).triu_(1)
         del model
-        if any(t.is_meta for m in self._modules() for t in [*m.parameters(), *m.buffers()]):
-            raise RuntimeError("CLIP text tower left partly uninitialised")  # an open_clip change
         self.tokenizer = open_clip.get_tokenizer("ViT-B-32")
         self._freeze()
         self.positional_embedding.requires_grad_(False)

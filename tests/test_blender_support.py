@@ -1,0 +1,194 @@
+"""Shared helpers for the add-on's tests (a stand-in pipeline, test rigs), and their own checks.
+
+The stand-in pipeline keeps the engine's contract (ude_core.pipeline.UDEPipeline.generate):
+20 fps Motions whose segments give [start, end, kind] in motion frames, a text segment
+lasting its seconds, an audio segment exactly (end - start) seconds rounded down to 4 frames.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+bpy = pytest.importorskip("bpy")
+
+from ude_core.errors import UDEError  # noqa: E402
+from ude_core.motion import Motion  # noqa: E402
+from ude_core.skeleton import JOINT_NAMES, PARENTS, pelvis_height  # noqa: E402
+
+PARENTS_OR_SELF = [p if p >= 0 else 0 for p in PARENTS]
+
+
+def segment_frames(seg) -> int:
+    if seg.kind == "text":
+        return max(4, int(round(seg.seconds * 20 / 4)) * 4)
+    import soundfile
+
+    end = seg.end if seg.end is not None else soundfile.info(seg.path).duration
+    frames = int(math.floor((end - (seg.start or 0.0)) * 20 / 4 + 1e-9)) * 4
+    if frames < 4:
+        raise UDEError(f"{seg.path}: audio segment shorter than 0.2 s")
+    return frames
+
+
+def smooth_motion(frames: int, seed: int = 0, amplitude: float = 0.35) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    t = np.arange(frames)[:, None, None] / 20.0
+    freq = rng.uniform(0.2, 1.2, size=(1, 24, 3))
+    phase = rng.uniform(0, 2 * np.pi, size=(1, 24, 3))
+    poses = amplitude * np.sin(2 * np.pi * freq * t + phase)
+    trans = np.zeros((frames, 3))
+    trans[:, 1] = pelvis_height() + 0.03 * np.sin(np.arange(frames) / 5.0)
+    trans[:, 2] = np.arange(frames) * 0.02  # walking forward, 0.4 m/s
+    return poses, trans
+
+
+class FakePipeline:
+    def __init__(self, delay: float = 0.0):
+        self.delay = delay
+        self.calls = []
+
+    def generate(self, segments, options, progress=None, cancel=None):
+        import time
+
+        self.calls.append((list(segments), options))
+        lengths = [segment_frames(s) for s in segments]
+        motions = []
+        for k in range(options.samples):
+            for step in range(10):
+                if cancel is not None and cancel():
+                    raise Cancelled()
+                if progress is not None:
+                    progress("sampling tokens", step / 10)
+                end = time.monotonic() + self.delay / 10
+                while time.monotonic() < end:  # like the engine: check for Cancel often
+                    time.sleep(0.02)
+                    if cancel is not None and cancel():
+                        raise Cancelled()
+            poses, trans = smooth_motion(sum(lengths), seed=options.seed + k)
+            starts = np.cumsum([0] + lengths)
+            segs = np.array([[starts[i], starts[i + 1], 0 if s.kind == "text" else 1]
+                             for i, s in enumerate(segments)])
+            motions.append(Motion(20.0, trans, poses, tokens=np.zeros(sum(lengths) // 4, dtype=np.int64),
+                                  segments=segs, texts=[s.prompt for s in segments]))
+        return motions
+
+
+class Cancelled(UDEError):
+    """As the engine's pipeline.Cancelled."""
+
+
+def use_fake_pipeline(monkeypatch, delay: float = 0.0) -> FakePipeline:
+    from ude_blender import engine
+
+    fake = FakePipeline(delay)
+    engine.forget_pipelines()
+    monkeypatch.setattr(engine, "load_pipeline", lambda model_dir=None: fake)
+    return fake
+
+
+# --- test rigs ------------------------------------------------------------------------
+
+MIXAMO = {"Pelvis": "Hips", "Spine1": "Spine", "Spine2": "Spine1", "Spine3": "Spine2", "Neck": "Neck",
+          "Head": "Head", "L_Hip": "LeftUpLeg", "L_Knee": "LeftLeg", "L_Ankle": "LeftFoot",
+          "L_Foot": "LeftToeBase", "L_Collar": "LeftShoulder", "L_Shoulder": "LeftArm",
+          "L_Elbow": "LeftForeArm", "L_Wrist": "LeftHand"}
+MIXAMO.update({k.replace("L_", "R_"): v.replace("Left", "Right") for k, v in list(MIXAMO.items()) if k.startswith("L_")})
+
+
+def mixamo_apose(prefix: str = "mixamorig:", name: str = "Mixamo", seed: int = 3):
+    """A Mixamo-named armature as an FBX import leaves it: Y up inside, centimetres, the
+    object turned 90 degrees about X and scaled 0.01; arms in an A-pose (45 degrees down),
+    legs slightly apart, longer limbs than SMPL, and random bone rolls."""
+    from ude_blender import blender_rig, smpl_rig
+    from ude_core import rotations as rot
+    from ude_core.skeleton import PARENTS
+
+    joints = smpl_rig.rest_joints() * 1.15  # Y up, metres
+    down = {"L": rot.axis_angle_to_matrix(np.array([0, 0, -np.pi / 4])),
+            "R": rot.axis_angle_to_matrix(np.array([0, 0, np.pi / 4]))}
+    for side, chain in (("L", (16, 18, 20, 22)), ("R", (17, 19, 21, 23))):
+        pivot = joints[chain[0]].copy()
+        for j in chain[1:]:
+            joints[j] = pivot + down[side] @ (joints[j] - pivot)
+    spread = {"L": rot.axis_angle_to_matrix(np.array([0, 0, 0.08])),
+              "R": rot.axis_angle_to_matrix(np.array([0, 0, -0.08]))}
+    for side, chain in (("L", (1, 4, 7, 10)), ("R", (2, 5, 8, 11))):
+        pivot = joints[chain[0]].copy()
+        for j in chain[1:]:
+            joints[j] = pivot + spread[side] @ (joints[j] - pivot)
+    smpl_names = list(JOINT_NAMES)
+    keep = [j for j, n in enumerate(smpl_names) if n in MIXAMO]
+    heads = joints * 100.0  # centimetres, Y up: the armature space of an FBX import
+    tails = []
+    for j in keep:
+        kids = [c for c in keep if PARENTS[c] == j]
+        c = {0: 3, 9: 12}.get(j, kids[0] if kids else None)
+        tails.append(heads[c] if c is not None else heads[j] + {15: (0, 20, 0), 10: (0, 0, 8), 11: (0, 0, 8),
+                                                               20: (10, 0, 0), 21: (-10, 0, 0)}[j])
+    parents = [keep.index(PARENTS[j]) if PARENTS[j] >= 0 else -1 for j in keep]
+    rolls = np.random.default_rng(seed).uniform(-np.pi, np.pi, len(keep))
+    names = [prefix + MIXAMO[smpl_names[j]] for j in keep]
+    obj = blender_rig.build_armature(name, heads[keep], np.array(tails), names, parents,
+                                     bpy.context.scene.collection, rolls=rolls)
+    obj.rotation_euler = (np.pi / 2, 0, 0)
+    obj.scale = (0.01, 0.01, 0.01)
+    obj.location = (1.5, 0.5, 0)
+    bpy.context.view_layer.update()
+    return obj
+
+
+def limb_errors(obj, bones: dict[str, str], motion, frames, times, skip=()) -> np.ndarray:
+    """Angles (degrees) between each limb's world direction on the rig and on SMPL."""
+    from ude_blender import retarget
+    from ude_core import rotations as rot
+    from ude_core.skeleton import Skeleton, forward_kinematics
+
+    trans, poses = retarget.sample(motion, times)
+    pos, _ = forward_kinematics(rot.axis_angle_to_matrix(poses), trans, Skeleton().offsets)
+    C = retarget.Y_UP_TO_Z_UP
+    pairs = []
+    for j, name in enumerate(JOINT_NAMES):
+        c = retarget.main_child(j)
+        if c is not None and name in bones and JOINT_NAMES[c] in bones and name not in skip:
+            pairs.append((j, c))
+    out = []
+    scene = bpy.context.scene
+    for k, f in enumerate(frames):
+        scene.frame_set(int(f))
+        mw = np.array(obj.matrix_world)
+        for j, c in pairs:
+            hj = mw @ np.r_[np.array(obj.pose.bones[bones[JOINT_NAMES[j]]].head), 1]
+            hc = mw @ np.r_[np.array(obj.pose.bones[bones[JOINT_NAMES[c]]].head), 1]
+            d = (hc - hj)[:3]
+            s = C @ (pos[k, c] - pos[k, j])
+            cos = d @ s / np.linalg.norm(d) / np.linalg.norm(s)
+            out.append(np.degrees(np.arccos(np.clip(cos, -1, 1))))
+    return np.array(out)
+
+
+def make_wav(path, seconds: float, sr: int = 22050, clicks=()):
+    import soundfile
+
+    y = 0.05 * np.sin(2 * np.pi * 220 * np.arange(int(seconds * sr)) / sr).astype(np.float32)
+    for t in clicks:
+        i = int(t * sr)
+        y[i:i + 100] = 0.9
+    soundfile.write(str(path), y, sr)
+    return str(path)
+
+
+# --- checks of the helpers themselves ---------------------------------------------------
+
+def test_fake_pipeline_keeps_the_engine_contract(tmp_path):
+    from ude_core.job import Options, Segment
+
+    wav = make_wav(tmp_path / "a.wav", 3.3)
+    segs = [Segment("text", prompt="wave", seconds=2.0), Segment("audio", path=wav, start=0.5, end=2.95)]
+    (m,) = FakePipeline().generate(segs, Options())
+    assert m.fps == 20 and m.num_frames == 40 + 48
+    assert m.segments.tolist() == [[0, 40, 0], [40, 88, 1]]

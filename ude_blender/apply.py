@@ -1,0 +1,182 @@
+"""Put generated motions into a scene: the main-thread half of Generate (and of the batch).
+
+A Request is everything Generate needs, gathered and checked on the main thread when the
+button is pressed (so bad input fails at once, before any work starts); `apply` runs on
+the main thread when the motions come back. It looks the target up again by its session
+id (renaming is fine, deleting is an error), creates the SMPL armature when there is no
+target, and writes one new action per variation. If anything fails half way, what it
+created is removed again: the scene is left as it was.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import bpy
+import numpy as np
+
+from . import blender_rig, keys, mapping as mp, retarget, timeline
+from .engine import MODEL_FPS, Options, Segment, UDEError
+from .sequencer import fps_of
+
+
+@dataclass
+class Request:
+    scene: str
+    segments: tuple[Segment, ...]
+    anchors: tuple[float | None, ...]  # scene frame each segment must start at, or None
+    labels: tuple[str, ...]  # per segment, for NLA strips and the action's name
+    options: Options = field(default_factory=Options)
+    target_uid: int | None = None  # session_uid of the armature; None: create the SMPL one
+    target_name: str = ""
+    mapping: mp.Mapping | None = None
+    model_dir: str = ""
+    start_frame: float = 1.0
+    in_place: bool = False
+    scale_root: bool = True
+    nla: bool = False
+    frame_range: bool = True
+    body: str = "STAND_IN"
+    smpl_model: str = ""
+
+
+@dataclass
+class Result:
+    object: str
+    actions: list[str]
+    first: int
+    last: int
+    keys: int
+    seconds: float  # time spent writing keys
+    warnings: list[str] = field(default_factory=list)
+    placement: timeline.Placement | None = None
+    mapping: mp.Mapping | None = None
+    created: bool = False
+
+
+def find_object(uid: int | None, name: str):
+    if uid is not None:
+        for obj in bpy.data.objects:
+            if obj.session_uid == uid:
+                return obj
+        raise UDEError(f"the target armature {name!r} was deleted while generating")
+    return None
+
+
+def bundled_presets(user_dir: str | None = None) -> list[mp.Preset]:
+    return mp.load_presets(mp.bundled_dir(), user_dir)
+
+
+def smpl_mapping(bone_names) -> mp.Mapping:
+    preset = next(p for p in bundled_presets() if p.key == "smpl")
+    return mp.resolve(preset, bone_names)
+
+
+def check_mapping(obj, m: mp.Mapping) -> None:
+    names = set(obj.data.bones.keys())
+    missing = [b for b in list(m.bones.values()) + list(m.geometry.values()) + [m.root] if b and b not in names]
+    if missing:
+        raise UDEError(f"armature {obj.name!r} has no bone {missing[0]!r} (renamed or deleted?); "
+                       "detect the mapping again")
+
+
+def prepare(obj, m: mp.Mapping, view_layer=None) -> retarget.Plan:
+    """The retargeting plan for an armature, measuring constraint-driven controls if any."""
+    check_mapping(obj, m)
+    rig = blender_rig.rig_from_object(obj)
+    follows = None
+    if blender_rig.has_constraints(obj, m.bones):
+        follows = blender_rig.probe_follows(obj, rig, m.bones, m.root, m.properties, view_layer)
+    return retarget.plan(rig, m.bones, m.root or None, m.geometry, follows=follows)
+
+
+def write_motion(obj, p: retarget.Plan, motion, frames: np.ndarray, times: np.ndarray, name: str,
+                 in_place: bool = False, properties=None) -> tuple[keys.ActionWriter, int]:
+    trans, poses = retarget.sample(motion, times)
+    solution = retarget.solve(p, poses, trans, in_place=in_place)
+    channels = retarget.channels(p, solution, properties)
+    writer = keys.ActionWriter(obj, name)
+    return writer, writer.write(channels, frames)
+
+
+def _action_name(labels) -> str:
+    first = next((lab for lab in labels if lab), "motion")
+    return f"UDE {first}"[:60]
+
+
+def apply(request: Request, motions, context=None) -> Result:
+    context = context or bpy.context
+    scene = bpy.data.scenes.get(request.scene)
+    if scene is None:
+        raise UDEError(f"scene {request.scene!r} was deleted while generating")
+    if not motions:
+        raise UDEError("the engine returned no motion")
+    created_objects, created_actions = [], []
+    try:
+        obj = find_object(request.target_uid, request.target_name)
+        if obj is None:
+            collection = scene.collection
+            obj = blender_rig.create_smpl_armature(collection, body=request.body, smpl_model=request.smpl_model)
+            created_objects += [obj] + list(obj.children)
+            m = smpl_mapping(obj.data.bones.keys())
+        else:
+            if obj.type != "ARMATURE":
+                raise UDEError(f"{obj.name!r} is no longer an armature")
+            m = request.mapping or mp.detect(obj.data.bones.keys(), bundled_presets(), repr(obj.name))
+        view_layer = context.view_layer if context.scene == scene else scene.view_layers[0]
+        p = prepare(obj, m, view_layer)
+        if not request.scale_root:
+            p.scale = 1.0
+        fps = fps_of(scene)
+        placements, total_keys, spent = [], 0, 0.0
+        writers = []
+        base = _action_name(request.labels)
+        for i, motion in enumerate(motions):
+            place = timeline.place_chain(motion.segments, motion.fps or MODEL_FPS, motion.num_frames, fps,
+                                         list(request.anchors), request.start_frame)
+            t0 = time.perf_counter()
+            name = base if len(motions) == 1 else f"{base} v{i + 1}"
+            writer, n = write_motion(obj, p, motion, place.frames(), place.times(fps), name,
+                                     request.in_place, m.properties)
+            created_actions.append(writer.action)
+            spent += time.perf_counter() - t0
+            total_keys += n
+            writers.append(writer)
+            placements.append(place)
+        # Later variations are stashed first, so the first ends up active and every
+        # earlier action of the object stays on the NLA.
+        for writer in reversed(writers[1:]):
+            keys.assign(writer)
+            keys.stash(obj)
+        keys.assign(writers[0])
+        place = placements[0]
+        if request.nla and place.segments:
+            keys.segment_strips(writers[0], place.segments, request.labels)
+        if request.frame_range:
+            scene.frame_start, scene.frame_end = place.first, max(place.last, place.first)
+        warnings = list(p.warnings) + list(place.warnings)
+        return Result(obj.name, [w.action.name for w in writers], place.first, place.last, total_keys,
+                      spent, warnings, place, m, bool(created_objects))
+    except BaseException:
+        _remove(created_objects, created_actions)
+        raise
+
+
+def _remove(objects, actions):
+    for action in actions:
+        try:
+            bpy.data.actions.remove(action)
+        except (ReferenceError, RuntimeError):
+            pass
+    for obj in objects:
+        try:
+            data = obj.data
+            bpy.data.objects.remove(obj)
+            if data is not None and data.users == 0:
+                if isinstance(data, bpy.types.Armature):
+                    bpy.data.armatures.remove(data)
+                elif isinstance(data, bpy.types.Mesh):
+                    bpy.data.meshes.remove(data)
+        except (ReferenceError, RuntimeError):
+            pass

@@ -1,0 +1,513 @@
+"""Operators: Generate and Cancel, the segment list, the bone mapping and its presets.
+
+Generate gathers and checks a Request on the main thread, then runs the engine in a
+worker thread (worker.Job); a bpy.app.timers callback drains the job's queue, shows its
+progress, and applies the result on the main thread. In background mode (the bpy module,
+`blender -b`) timers never fire, so the same operator runs the engine synchronously.
+"""
+
+from __future__ import annotations
+
+import os
+import traceback
+from dataclasses import dataclass
+
+import bpy
+from bpy.app.handlers import persistent
+from bpy.props import BoolProperty, EnumProperty, StringProperty
+
+from . import apply as ap
+from . import engine, mapping as mp, prefs, sequencer
+from .engine import Options, Segment, UDEError
+from .worker import Job, one_line, run_sync
+
+POLL_SECONDS = 0.1
+
+
+# --- gathering a request on the main thread ----------------------------------------------
+
+def presets() -> list[mp.Preset]:
+    return mp.load_presets(mp.bundled_dir(), prefs.user_dir("rig_presets", create=False))
+
+
+def mapping_from_table(obj, all_presets=None) -> mp.Mapping | None:
+    """The armature's own mapping table as a Mapping (None when the table is empty)."""
+    rig = obj.ude_rig
+    bones = rig.as_dict()
+    if not bones:
+        return None
+    source = next((p for p in (all_presets or presets()) if p.key == rig.preset), None)
+    extra = mp.resolve(source, obj.data.bones.keys()) if source else mp.Mapping("", {})
+    geometry = {j: b for j, b in extra.geometry.items() if bones.get(j) == extra.bones.get(j)}
+    return mp.Mapping(rig.preset, bones, rig.root, geometry, extra.properties)
+
+
+def target_mapping(obj) -> mp.Mapping:
+    all_presets = presets()
+    return mapping_from_table(obj, all_presets) or mp.detect(obj.data.bones.keys(), all_presets, repr(obj.name))
+
+
+def segment_from_item(item, index: int, seq_scene) -> tuple[Segment, float | None, str]:
+    where = f"segment {index + 1}"
+    if item.kind == "TEXT":
+        seg = Segment("text", prompt=item.prompt.strip(), seconds=float(item.seconds))
+        return seg.validate(where), None, item.prompt.strip()
+    if item.source == "STRIP":
+        if not item.strip:
+            raise UDEError(f"{where}: choose a sound strip")
+        seg, frame = sequencer.strip_segment(seq_scene, item.strip)
+        return seg.validate(where), frame, item.strip
+    if not item.filepath:
+        raise UDEError(f"{where}: choose a sound file")
+    path = bpy.path.abspath(item.filepath)
+    if item.filepath.startswith("//") and not bpy.data.filepath or path.startswith("//"):
+        raise UDEError(f"{where}: {item.filepath} is relative to the .blend file, which is not saved yet")
+    if not os.path.isfile(path):
+        raise UDEError(f"{where}: file {path} not found")
+    seg = Segment("audio", path=os.path.normpath(path), start=float(item.start) or None,
+                  end=float(item.end) or None)
+    return seg.validate(where), None, os.path.basename(path)
+
+
+def build_request(context) -> ap.Request:
+    scene = context.scene
+    s = scene.ude
+    if len(s.segments) == 0:
+        raise UDEError("add a text or audio segment first")
+    seq_scene = getattr(context, "sequencer_scene", None) or scene
+    segments, anchors, labels = [], [], []
+    for i, item in enumerate(s.segments):
+        seg, anchor, label = segment_from_item(item, i, seq_scene)
+        segments.append(seg)
+        anchors.append(anchor)
+        labels.append(label)
+    options = Options(seed=s.seed, samples=s.variations, decoder=s.decoder, steps=s.steps).validate()
+    p = prefs.get(context)
+    target = s.target
+    mapping = None
+    if target is not None:
+        if target.type != "ARMATURE":
+            raise UDEError(f"{target.name!r} is not an armature")
+        mapping = target_mapping(target)
+        ap.prepare(target, mapping, context.view_layer)  # fail now, not after generating
+    if s.body == "SMPL" and target is None:
+        from . import smpl_body
+
+        smpl_body.find_model_file((p.smpl_model if p else "") or "")
+    start = scene.frame_start if s.start == "SCENE" else scene.frame_current
+    return ap.Request(
+        scene=scene.name, segments=tuple(segments), anchors=tuple(anchors), labels=tuple(labels),
+        options=options, target_uid=target.session_uid if target else None,
+        target_name=target.name if target else "", mapping=mapping,
+        model_dir=bpy.path.abspath(p.model_dir) if p and p.model_dir else "",
+        start_frame=float(start), in_place=s.in_place, scale_root=s.scale_root, nla=s.nla,
+        frame_range=s.frame_range, body=s.body, smpl_model=(p.smpl_model if p else "") or "")
+
+
+def make_work(request: ap.Request):
+    segments, options, model_dir = list(request.segments), request.options, request.model_dir or None
+
+    def work(progress, cancelled):
+        progress("loading model", 0.0)
+        pipe = engine.pipeline(model_dir)
+        return pipe.generate(segments, options, progress=progress, cancel=cancelled)
+
+    return work
+
+
+# --- the running job -------------------------------------------------------------------
+
+@dataclass
+class Session:
+    """The one generation in flight (module state: Blender has one UI to report to)."""
+
+    job: Job | None = None
+    request: ap.Request | None = None
+    stopping: Job | None = None  # a cancelled job whose thread has not ended yet
+
+    def busy(self) -> bool:
+        return self.job is not None
+
+
+SESSION = Session()
+
+
+def _status():
+    return bpy.context.window_manager.ude_status
+
+
+def _redraw():
+    for window in bpy.context.window_manager.windows:
+        for area in window.screen.areas:
+            if area.type in ("VIEW_3D", "SEQUENCE_EDITOR"):
+                area.tag_redraw()
+
+
+def _window_override():
+    wm = bpy.context.window_manager
+    window = bpy.context.window or (wm.windows[0] if wm.windows else None)
+    if window is None:
+        return {}
+    return {"window": window, "screen": window.screen}
+
+
+def report(message: str, kind: str = "ERROR") -> None:
+    """Put a line on the status bar from outside an operator (timer callbacks)."""
+    try:
+        with bpy.context.temp_override(**_window_override()):
+            bpy.ops.ude.report(message=message, kind=kind)
+    except RuntimeError:
+        pass  # an ERROR report also raises here; it has reached the status bar already
+    print(f"UDE: {message}")
+
+
+def finish(request: ap.Request, motions, status) -> ap.Result:
+    result = ap.apply(request, motions)
+    obj = bpy.data.objects.get(result.object)
+    scene = bpy.data.scenes.get(request.scene)
+    if obj is not None and result.mapping is not None and len(obj.ude_rig.bones) == 0:
+        obj.ude_rig.fill(result.mapping.bones, result.mapping.root, result.mapping.preset)
+    if obj is not None and result.created and scene is not None:
+        scene.ude.target = obj  # the next Generate animates the same figure (a new action)
+    status.info = summary(result)
+    return result
+
+
+def summary(result: ap.Result) -> str:
+    text = (f"{result.object}: {', '.join(result.actions)}, frames {result.first}-{result.last}")
+    if result.warnings:
+        text += " | " + " | ".join(result.warnings)
+    return text
+
+
+def _drain():
+    """Timer callback: progress and results from the worker, on the main thread."""
+    job = SESSION.job
+    if job is None:
+        return None
+    status = _status()
+    try:
+        for msg in job.poll():
+            if msg.kind == "progress":
+                status.stage, status.progress = msg.stage, msg.fraction
+                continue
+            request = SESSION.request
+            SESSION.job = SESSION.request = None
+            status.running = False
+            if msg.kind == "done":
+                try:
+                    with bpy.context.temp_override(**_window_override()):
+                        result = finish(request, msg.result, status)
+                        bpy.ops.ed.undo_push(message="UDE Generate")
+                    report(f"generated {result.last - result.first + 1} frames onto {result.object}", "INFO")
+                except UDEError as e:
+                    status.error = one_line(e)
+                    report(status.error)
+                except Exception as e:  # noqa: BLE001 - never leave Blender with a dead timer and no word
+                    traceback.print_exc()
+                    status.error = one_line(e)
+                    report(status.error)
+            elif msg.kind == "error":
+                status.error = msg.error
+                report(msg.error)
+            elif msg.kind == "cancelled":
+                status.info = "cancelled"
+            _redraw()
+            return None
+    except Exception as e:  # noqa: BLE001
+        traceback.print_exc()
+        SESSION.job = SESSION.request = None
+        status.running, status.error = False, one_line(e)
+        return None
+    _redraw()
+    return POLL_SECONDS
+
+
+def start(request: ap.Request, work) -> Job:
+    status = _status()
+    status.running, status.stage, status.progress, status.error, status.info = True, "starting", 0.0, "", ""
+    SESSION.request = request
+    SESSION.job = Job(work, "UDE generate").start()
+    if not bpy.app.timers.is_registered(_drain):
+        bpy.app.timers.register(_drain, first_interval=POLL_SECONDS)
+    return SESSION.job
+
+
+def cancel() -> bool:
+    job = SESSION.job
+    if job is None:
+        return False
+    job.cancel()
+    SESSION.stopping, SESSION.job, SESSION.request = job, None, None
+    status = _status()
+    status.running, status.stage, status.progress, status.info = False, "", 0.0, "cancelled"
+    _redraw()
+    return True
+
+
+@persistent
+def _on_load_pre(*_args):
+    cancel()  # the request points into the file being closed
+
+
+# --- operators -------------------------------------------------------------------------
+
+class UDE_OT_generate(bpy.types.Operator):
+    bl_idname = "ude.generate"
+    bl_label = "Generate"
+    bl_description = "Generate motion from the segments onto the armature (a new action; nothing is overwritten)"
+    bl_options = {"REGISTER", "UNDO"}
+
+    synchronous: BoolProperty(name="Synchronous", options={"HIDDEN", "SKIP_SAVE"},
+                              description="Run on the main thread (always so in background mode)")
+
+    def execute(self, context):
+        if SESSION.busy():
+            self.report({"ERROR"}, "a generation is already running: wait for it or cancel it")
+            return {"CANCELLED"}
+        if SESSION.stopping is not None and SESSION.stopping.thread.is_alive():
+            self.report({"ERROR"}, "the cancelled generation is still stopping; try again in a moment")
+            return {"CANCELLED"}
+        status = context.window_manager.ude_status
+        status.error = status.info = ""
+        try:
+            request = build_request(context)
+        except UDEError as e:
+            status.error = one_line(e)
+            self.report({"ERROR"}, status.error)
+            return {"CANCELLED"}
+        work = make_work(request)
+        if not (bpy.app.background or self.synchronous):
+            start(request, work)
+            return {"FINISHED"}
+
+        def progress(stage, fraction):
+            status.stage, status.progress = str(stage), float(fraction)
+
+        try:
+            motions = run_sync(work, progress)
+            result = finish(request, motions, status)
+        except Exception as e:  # noqa: BLE001 - one line for the user, the traceback for bugs
+            if not isinstance(e, UDEError):
+                traceback.print_exc()
+            status.error = one_line(e)
+            self.report({"ERROR"}, status.error)
+            return {"CANCELLED"}
+        for w in result.warnings:
+            self.report({"WARNING"}, w)
+        self.report({"INFO"}, f"generated {result.last - result.first + 1} frames onto {result.object}")
+        return {"FINISHED"}
+
+
+class UDE_OT_cancel(bpy.types.Operator):
+    bl_idname = "ude.cancel"
+    bl_label = "Cancel"
+    bl_description = "Stop the running generation; the scene stays as it was"
+
+    def execute(self, context):
+        if not cancel():
+            self.report({"WARNING"}, "nothing is running")
+            return {"CANCELLED"}
+        self.report({"INFO"}, "generation cancelled")
+        return {"FINISHED"}
+
+
+class UDE_OT_report(bpy.types.Operator):
+    bl_idname = "ude.report"
+    bl_label = "Report"
+    bl_options = {"INTERNAL"}
+
+    message: StringProperty()
+    kind: StringProperty(default="ERROR")
+
+    def execute(self, context):
+        self.report({self.kind if self.kind in ("ERROR", "WARNING", "INFO") else "INFO"}, self.message)
+        return {"FINISHED"}
+
+
+class UDE_OT_segment_add(bpy.types.Operator):
+    bl_idname = "ude.segment_add"
+    bl_label = "Add Segment"
+    bl_description = "Add a text or audio segment at the end of the chain"
+    bl_options = {"REGISTER", "UNDO"}
+
+    kind: EnumProperty(items=[("TEXT", "Text", ""), ("AUDIO", "Audio", "")])
+
+    def execute(self, context):
+        s = context.scene.ude
+        item = s.segments.add()
+        item.kind = self.kind
+        if self.kind == "AUDIO":
+            strips = sequencer.sound_strips(getattr(context, "sequencer_scene", None) or context.scene)
+            if strips:
+                item.source, item.strip = "STRIP", strips[0].name
+            else:
+                item.source = "FILE"
+        s.active_segment = len(s.segments) - 1
+        return {"FINISHED"}
+
+
+class UDE_OT_segment_remove(bpy.types.Operator):
+    bl_idname = "ude.segment_remove"
+    bl_label = "Remove Segment"
+    bl_options = {"REGISTER", "UNDO"}
+
+    @classmethod
+    def poll(cls, context):
+        return len(context.scene.ude.segments) > 0
+
+    def execute(self, context):
+        s = context.scene.ude
+        s.segments.remove(s.active_segment)
+        s.active_segment = min(s.active_segment, len(s.segments) - 1)
+        return {"FINISHED"}
+
+
+class UDE_OT_segment_move(bpy.types.Operator):
+    bl_idname = "ude.segment_move"
+    bl_label = "Move Segment"
+    bl_options = {"REGISTER", "UNDO"}
+
+    direction: EnumProperty(items=[("UP", "Up", ""), ("DOWN", "Down", "")])
+
+    def execute(self, context):
+        s = context.scene.ude
+        i = s.active_segment
+        j = i - 1 if self.direction == "UP" else i + 1
+        if 0 <= i < len(s.segments) and 0 <= j < len(s.segments):
+            s.segments.move(i, j)
+            s.active_segment = j
+        return {"FINISHED"}
+
+
+def _target(context):
+    obj = context.scene.ude.target
+    return obj if obj is not None and obj.type == "ARMATURE" else None
+
+
+class UDE_OT_detect_mapping(bpy.types.Operator):
+    bl_idname = "ude.detect_mapping"
+    bl_label = "Detect Bones"
+    bl_description = "Fill the bone mapping by recognising the rig's naming (Mixamo, Rigify, Unreal, BVH, SMPL)"
+    bl_options = {"REGISTER", "UNDO"}
+
+    @classmethod
+    def poll(cls, context):
+        return _target(context) is not None
+
+    def execute(self, context):
+        obj = _target(context)
+        try:
+            m = mp.detect(obj.data.bones.keys(), presets(), repr(obj.name))
+        except UDEError as e:
+            self.report({"ERROR"}, one_line(e))
+            return {"CANCELLED"}
+        obj.ude_rig.fill(m.bones, m.root, m.preset)
+        self.report({"INFO"}, f"{obj.name}: {len(m.bones)} joints found ({m.preset})")
+        return {"FINISHED"}
+
+
+def _preset_items(self, context):
+    items = [(p.key, p.name, p.description) for p in presets()]
+    _preset_items.cache = items  # Blender needs the strings kept alive
+    return items or [("", "(no presets)", "")]
+
+
+class UDE_OT_load_preset(bpy.types.Operator):
+    bl_idname = "ude.load_preset"
+    bl_label = "Load Mapping Preset"
+    bl_options = {"REGISTER", "UNDO"}
+    bl_property = "preset"
+
+    preset: EnumProperty(name="Preset", items=_preset_items)
+
+    @classmethod
+    def poll(cls, context):
+        return _target(context) is not None
+
+    def invoke(self, context, event):
+        context.window_manager.invoke_search_popup(self)
+        return {"RUNNING_MODAL"}
+
+    def execute(self, context):
+        obj = _target(context)
+        preset = next((p for p in presets() if p.key == self.preset), None)
+        if preset is None:
+            self.report({"ERROR"}, f"no preset {self.preset!r}")
+            return {"CANCELLED"}
+        m = mp.resolve(preset, obj.data.bones.keys())
+        obj.ude_rig.fill(m.bones, m.root, m.preset)
+        self.report({"INFO"}, f"{preset.name}: {len(m.bones)} of {len(preset.bones)} bones found")
+        return {"FINISHED"}
+
+
+class UDE_OT_save_preset(bpy.types.Operator):
+    bl_idname = "ude.save_preset"
+    bl_label = "Save Mapping Preset"
+    bl_description = "Save the bone mapping table as a preset for other rigs named the same way"
+
+    name: StringProperty(name="Name", default="My rig")
+
+    @classmethod
+    def poll(cls, context):
+        obj = _target(context)
+        return obj is not None and bool(obj.ude_rig.as_dict())
+
+    def invoke(self, context, event):
+        return context.window_manager.invoke_props_dialog(self)
+
+    def execute(self, context):
+        obj = _target(context)
+        m = mapping_from_table(obj)
+        preset = mp.Preset(self.name, m.bones, m.root, m.geometry, m.properties,
+                           f"saved from {obj.name}", 50, mp.slug(self.name) if self.name.strip() else "")
+        try:
+            path = mp.save_preset(prefs.user_dir("rig_presets"), preset)
+        except (UDEError, OSError) as e:
+            self.report({"ERROR"}, one_line(e))
+            return {"CANCELLED"}
+        obj.ude_rig.preset = path.stem
+        self.report({"INFO"}, f"saved {path}")
+        return {"FINISHED"}
+
+
+class UDE_OT_create_smpl(bpy.types.Operator):
+    bl_idname = "ude.create_smpl_armature"
+    bl_label = "Create SMPL Armature"
+    bl_description = "Add an SMPL-24 armature with a body and make it the target"
+    bl_options = {"REGISTER", "UNDO"}
+
+    def execute(self, context):
+        from . import blender_rig
+
+        s = context.scene.ude
+        p = prefs.get(context)
+        try:
+            obj = blender_rig.create_smpl_armature(context.collection or context.scene.collection, body=s.body,
+                                                   smpl_model=(p.smpl_model if p else "") or "")
+        except UDEError as e:
+            self.report({"ERROR"}, one_line(e))
+            return {"CANCELLED"}
+        s.target = obj
+        return {"FINISHED"}
+
+
+classes = (UDE_OT_generate, UDE_OT_cancel, UDE_OT_report, UDE_OT_segment_add, UDE_OT_segment_remove,
+           UDE_OT_segment_move, UDE_OT_detect_mapping, UDE_OT_load_preset, UDE_OT_save_preset,
+           UDE_OT_create_smpl)
+
+
+def register():
+    for cls in classes:
+        bpy.utils.register_class(cls)
+    bpy.app.handlers.load_pre.append(_on_load_pre)
+
+
+def unregister():
+    cancel()
+    if bpy.app.timers.is_registered(_drain):
+        bpy.app.timers.unregister(_drain)
+    if _on_load_pre in bpy.app.handlers.load_pre:
+        bpy.app.handlers.load_pre.remove(_on_load_pre)
+    for cls in reversed(classes):
+        bpy.utils.unregister_class(cls)

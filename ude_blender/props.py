@@ -1,0 +1,108 @@
+"""Settings: per scene (what to generate), per armature (its bone mapping), per window
+manager (progress and errors, never saved)."""
+
+from __future__ import annotations
+
+import bpy
+from bpy.props import (BoolProperty, CollectionProperty, EnumProperty, FloatProperty, IntProperty,
+                       PointerProperty, StringProperty)
+
+from .retarget import JOINTS
+
+
+def _is_armature(self, obj):
+    return obj.type == "ARMATURE"
+
+
+class UDE_PG_segment(bpy.types.PropertyGroup):
+    kind: EnumProperty(name="Kind", items=[("TEXT", "Text", "A text prompt", "FONT_DATA", 0),
+                                           ("AUDIO", "Audio", "Music from a sound strip or a file", "SOUND", 1)])
+    prompt: StringProperty(name="Prompt", description="What the character does",
+                           default="a person walks forward")
+    seconds: FloatProperty(name="Seconds", description="Length of this text segment",
+                           default=4.0, min=0.2, max=600.0, step=20, precision=1)
+    source: EnumProperty(name="Source", items=[("STRIP", "Sound Strip", "A sound strip of the sequencer: "
+                                                "exactly the part it plays, where it plays"),
+                                               ("FILE", "File", "A sound file, from Start to End seconds")])
+    strip: StringProperty(name="Strip", description="Sound strip in the scene's sequencer")
+    filepath: StringProperty(name="File", subtype="FILE_PATH")
+    start: FloatProperty(name="Start", description="Seconds into the file", default=0.0, min=0.0)
+    end: FloatProperty(name="End", description="Seconds into the file (0: to its end)", default=0.0, min=0.0)
+
+
+class UDE_PG_bone(bpy.types.PropertyGroup):
+    # `name` (inherited) holds the SMPL joint; `bone` the rig's bone playing it.
+    bone: StringProperty(name="Bone", description="The rig's bone for this SMPL joint (empty: not driven)")
+
+
+class UDE_PG_rig(bpy.types.PropertyGroup):
+    bones: CollectionProperty(type=UDE_PG_bone)
+    root: StringProperty(name="Root Bone", description="Bone that carries root motion (empty: the Pelvis bone)")
+    preset: StringProperty(name="Preset", description="Preset the mapping came from")
+    active: IntProperty()
+
+    def as_dict(self) -> dict[str, str]:
+        return {item.name: item.bone for item in self.bones if item.bone}
+
+    def fill(self, bones: dict[str, str], root: str = "", preset: str = ""):
+        self.bones.clear()
+        for joint in JOINTS:
+            item = self.bones.add()
+            item.name, item.bone = joint, bones.get(joint, "")
+        self.root, self.preset = root, preset
+
+
+class UDE_PG_scene(bpy.types.PropertyGroup):
+    target: PointerProperty(name="Armature", type=bpy.types.Object, poll=_is_armature,
+                            description="Rig to animate (empty: create an SMPL armature)")
+    segments: CollectionProperty(type=UDE_PG_segment)
+    active_segment: IntProperty()
+    seed: IntProperty(name="Seed", default=0, min=0)
+    variations: IntProperty(name="Variations", description="How many motions to generate (one action each)",
+                            default=1, min=1, max=16)
+    decoder: EnumProperty(name="Decoder", items=[
+        ("vq", "Fast", "The VQ decoder: fast and deterministic"),
+        ("dmd", "Diverse", "The diffusion decoder: slower, more varied")])
+    steps: IntProperty(name="Steps", description="Diffusion steps of the diverse decoder",
+                       default=20, min=1, max=1000)
+    start: EnumProperty(name="Start", description="Where a chain without sound strips starts", items=[
+        ("SCENE", "Scene Start", "At the scene's start frame"),
+        ("CURRENT", "Current Frame", "At the current frame")])
+    in_place: BoolProperty(name="In Place", description="Keep the character over its spot (no travel)")
+    scale_root: BoolProperty(name="Scale Root Motion", default=True,
+                             description="Scale root motion to the rig's leg length, so feet do not slide")
+    nla: BoolProperty(name="NLA Strip per Segment",
+                      description="Also lay the action out as one NLA strip per segment")
+    frame_range: BoolProperty(name="Set Frame Range", default=True,
+                              description="Set the scene's frame range to the generated motion")
+    body: EnumProperty(name="Body", description="Body of a newly created SMPL armature", items=[
+        ("STAND_IN", "Stand-in", "A simple skinned figure"),
+        ("SMPL", "SMPL Mesh", "The skinned SMPL mesh (needs your SMPL model file and smplx)"),
+        ("NONE", "None", "Bones only")])
+
+
+class UDE_PG_status(bpy.types.PropertyGroup):
+    running: BoolProperty()
+    stage: StringProperty()
+    progress: FloatProperty(min=0.0, max=1.0)
+    error: StringProperty()
+    info: StringProperty()
+
+
+classes = (UDE_PG_segment, UDE_PG_bone, UDE_PG_rig, UDE_PG_scene, UDE_PG_status)
+
+
+def register():
+    for cls in classes:
+        bpy.utils.register_class(cls)
+    bpy.types.Scene.ude = PointerProperty(type=UDE_PG_scene)
+    bpy.types.Object.ude_rig = PointerProperty(type=UDE_PG_rig)
+    bpy.types.WindowManager.ude_status = PointerProperty(type=UDE_PG_status)
+
+
+def unregister():
+    del bpy.types.WindowManager.ude_status
+    del bpy.types.Object.ude_rig
+    del bpy.types.Scene.ude
+    for cls in reversed(classes):
+        bpy.utils.unregister_class(cls)
