@@ -244,8 +244,12 @@ def build_parser() -> argparse.ArgumentParser:
     n.add_argument("--seed", type=int, default=0)
     n.set_defaults(func=cmd_init)
 
+    from .data import add_data_parser
     from .eval import add_eval_parser
+    from .train import add_train_parser
 
+    add_data_parser(sub)
+    add_train_parser(sub)
     add_eval_parser(sub)
     return p
 

@@ -1,0 +1,125 @@
+"""Music synthesis, beats, the Beat Align Score and beat-aligned time warping."""
+
+import numpy as np
+import pytest
+
+from ude_core import music as M
+from ude_core.errors import UDEError
+from ude_core.motion import Motion
+
+
+@pytest.mark.parametrize("genre", sorted(M.GENRES))
+def test_beats_match_rendered_onsets(genre):
+    import librosa
+
+    m = M.synthesize(8.0, bpm=110, genre=genre, seed=3, offset=0.25)
+    assert m.samples.dtype == np.float32 and len(m.samples) == 8 * M.SAMPLE_RATE
+    assert np.abs(m.samples).max() <= 1.0
+    env = librosa.onset.onset_strength(y=m.samples, sr=M.SAMPLE_RATE, hop_length=256)
+    fps = M.SAMPLE_RATE / 256
+    peaks = librosa.util.peak_pick(env, pre_max=3, post_max=3, pre_avg=5, post_avg=5, delta=0.2 * env.max(), wait=3)
+    onset_times = peaks / fps
+    beats = m.beats[(m.beats > 0.1) & (m.beats < 7.9)]
+    near = np.array([np.min(np.abs(onset_times - b)) for b in beats])
+    assert np.mean(near < 0.03) >= 0.9, (genre, near)
+    # The onset strength is higher right at the beats than in between.
+    at = np.array([env[int(round(b * fps)) - 2:int(round(b * fps)) + 3].max() for b in beats])
+    between = np.array([env[int(round((b + 30 / 110) * fps)) - 1:int(round((b + 30 / 110) * fps)) + 2].max()
+                        for b in beats if b + 0.3 < 7.9])
+    assert at.mean() > between.mean()
+
+
+def test_beat_grid_tempo_and_downbeats():
+    for seed in range(12):
+        m = M.synthesize(4.0, seed=seed)
+        assert 70 <= m.bpm <= 180
+        assert np.allclose(np.diff(m.beats), 60 / m.bpm)
+        assert set(np.round(m.downbeats, 6)) <= set(np.round(m.beats, 6))
+    w = M.synthesize(6.0, bpm=90, genre="waltz", seed=0, offset=0.5)
+    assert w.meter == 3 and np.allclose(np.diff(w.downbeats), 3 * 60 / 90)
+    assert np.isclose(w.beats[0], 0.5 - 60 / 90 * 0) or w.beats[0] < 0.5  # beats before the offset too
+    for bad in (60, 200):
+        with pytest.raises(UDEError, match="outside"):
+            M.synthesize(2.0, bpm=bad)
+    with pytest.raises(UDEError, match="unknown genre"):
+        M.synthesize(2.0, genre="polka")
+
+
+def test_seed_reproducibility():
+    a = M.synthesize(3.0, seed=7)
+    b = M.synthesize(3.0, seed=7)
+    c = M.synthesize(3.0, seed=8)
+    assert np.array_equal(a.samples, b.samples) and a.bpm == b.bpm and a.genre == b.genre
+    assert not np.array_equal(a.samples[:len(c.samples)], c.samples)
+
+
+def _bouncer(seconds=10.0, seed=0):
+    """A 20 fps motion that squats at irregular times (its kinematic beats)."""
+    rng = np.random.default_rng(seed)
+    intervals = rng.uniform(0.45, 0.8, 40)
+    dips = np.cumsum(intervals)
+    dips = dips[dips < seconds - 0.3]
+    t = np.arange(int(seconds * 20)) / 20.0
+    # Knee bend: a smooth bump between consecutive dips; speed is zero at each dip.
+    phase = np.interp(t, np.concatenate([[0], dips, [seconds]]), np.arange(len(dips) + 2))
+    bend = 0.6 * np.sin(np.pi * phase) ** 2
+    poses = np.zeros((len(t), 24, 3))
+    poses[:, 1, 0] = poses[:, 2, 0] = -bend
+    poses[:, 4, 0] = poses[:, 5, 0] = 2 * bend
+    poses[:, 16, 2], poses[:, 17, 2] = -1.0 - bend, 1.0 + bend
+    trans = np.stack([np.zeros_like(t), 0.93 - 0.15 * bend, np.zeros_like(t)], 1)
+    return Motion(20.0, trans, poses)
+
+
+def test_time_warp_identity_and_stretch():
+    m = _bouncer(4.0)
+    d = (m.num_frames - 1) / 20
+    same = M.time_warp(m, [0, 1.0, d], [0, 1.0, d])
+    assert same.num_frames == m.num_frames and np.allclose(same.poses, m.poses, atol=1e-5)
+    slow = M.time_warp(m, [0, d], [0, 2 * d], smooth=False)
+    assert slow.num_frames == 2 * (m.num_frames - 1) + 1
+    assert np.allclose(slow.trans[::2], m.trans, atol=1e-5)
+    with pytest.raises(UDEError, match="increase"):
+        M.time_warp(m, [0, 1, 0.5], [0, 1, 2])
+    fine = np.linspace(0, d, 200)
+    anchors_s, anchors_d = [0, 1.0, 2.0, d], [0, 1.3, 2.1, d + 0.4]
+    mapped = M.warp_map(anchors_s, anchors_d, np.array(anchors_s))
+    assert np.allclose(mapped, anchors_d)  # the smooth warp still passes through every anchor
+    assert np.all(np.diff(M.warp_map(anchors_s, anchors_d, fine)) > 0)
+
+
+def test_beat_warp_moves_motion_beats_onto_music_beats():
+    m = _bouncer(12.0, seed=1)
+    bpm = 100.0
+    before = M.motion_bas(m, M.beat_grid(m.seconds, bpm, 0.0)[0])
+    w = M.beat_warp(m, bpm)
+    grid = M.beat_grid(w.motion.seconds, bpm, w.offset)[0]
+    after = M.motion_bas(w.motion, grid)
+    # The anchors land exactly on beats; the re-detected beats follow them.
+    assert len(w.dst_anchors) >= 8
+    assert np.allclose((w.dst_anchors - w.offset) / (60 / bpm), np.round((w.dst_anchors - w.offset) / (60 / bpm)),
+                       atol=1e-6)
+    assert after > before + 0.25 and after > 0.6, (before, after)
+
+
+def test_pair_with_music_features_and_evidence():
+    m = _bouncer(6.0, seed=2)
+    p = M.pair_with_music(m, seed=5, genre="backbeat_rock")
+    assert p.audio.shape == (3 * p.motion.num_frames, 438) and p.motion.fps == 20.0
+    assert 70 <= p.music.bpm <= 180 and abs(p.music.seconds - p.motion.num_frames / 20) < 1e-6
+    assert p.bas_after >= p.bas_uniform - 1e-9 and p.bas_after > p.bas_before
+    assert p.info["warp"] in ("beats", "tempo")
+    q = M.pair_with_music(m, seed=5, genre="backbeat_rock")
+    assert np.array_equal(p.audio, q.audio)  # reproducible from the seed
+    still = Motion(20.0, np.zeros((40, 3)), np.zeros((40, 24, 3)))
+    with pytest.raises(UDEError, match="kinematic beats"):
+        M.pair_with_music(still, seed=0)
+
+
+def test_choose_tempo_stays_near_natural():
+    rng = np.random.default_rng(0)
+    for nat in (60, 100, 150, 200):
+        for _ in range(20):
+            bpm, ratio = M.choose_tempo(nat, rng)
+            assert 70 <= bpm <= 180 and ratio in (0.5, 1.0, 2.0)
+            assert 0.88 - 1e-9 <= bpm / (nat * ratio) <= 1.12 + 1e-9 or bpm in (70, 180)

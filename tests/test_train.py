@@ -1,0 +1,314 @@
+"""`ude train`: the three stages on a tiny model and a tiny synthetic dataset, checkpoints,
+resuming, the bundle they build, stopping cleanly, and a real two-process gloo run."""
+
+import csv
+import dataclasses
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from ude_core import train as T
+from ude_core.bundle import load_bundle
+from ude_core.config import DMDConfig, MATEConfig, UTTConfig, VQConfig, default_config
+from ude_core.dataset import Clip, MotionDataset
+from ude_core.errors import UDEError
+from ude_core.features import encode
+from ude_core.motion import Motion
+
+TEXTS = ["a person walks forward", "someone waves with the left hand", "a man jumps up and down",
+         "a person turns around slowly", "somebody kicks with the right leg", "a dancer spins"]
+REPO = Path(__file__).resolve().parent.parent
+
+
+def tiny_config():
+    return dataclasses.replace(
+        default_config(), name="tiny", window_frames=64,
+        vq=VQConfig(codebook_size=32, code_dim=32, width=32, depth=1, dec_layers=1, dec_heads=2, dec_ff=64,
+                    restart_pool=256),
+        mate=MATEConfig(width=32, heads=2, ff=64, layers=1, max_len=256, dropout=0.0),
+        utt=UTTConfig(width=32, heads=2, layers=2, block_size=64, max_cond_len=256, noise_dim=8, dropout=0.0,
+                      disc_width=32, disc_heads=2, disc_layers=1),
+        dmd=DMDConfig(width=32, heads=2, ff=64, enc_layers=1, dec_layers=1, num_steps=100, sample_steps=5,
+                      dropout=0.0))
+
+
+def make_dataset(root, n_train=8, n_val=2, seed=0):
+    """Smooth random motion; every other clip has (random) music features, most have texts."""
+    rng = np.random.default_rng(seed)
+    clips, motion, audio = [], [], []
+    row = arow = 0
+    for i in range(n_train + n_val):
+        n = int(rng.integers(40, 200)) if i else 30  # clip 0 is shorter than the 64-frame window
+        t = np.arange(n)[:, None, None] / 20.0
+        poses = 0.3 * np.sin(2 * np.pi * rng.uniform(0.3, 1.5, (1, 24, 3)) * t + rng.uniform(0, 6.3, (1, 24, 3)))
+        trans = np.zeros((n, 3))
+        trans[:, 1], trans[:, 2] = 0.9, np.linspace(0, 0.05 * n / 20, n)
+        music = i % 2 == 0
+        if music:
+            audio.append(rng.standard_normal((n * 3, 438)).astype(np.float32))
+        texts = [] if i == 2 else [TEXTS[i % 6], TEXTS[(i + 1) % 6]]  # clip 2: music only
+        clips.append(Clip(name=f"clip{i}", source="synthetic", split="train" if i < n_train else "val",
+                          texts=texts, start=row, length=n, audio_start=arow if music else -1))
+        motion.append(encode(Motion(20, trans, poses), "rot6d"))
+        row, arow = row + n, arow + (n * 3 if music else 0)
+    return MotionDataset.save(root, clips, np.concatenate(motion), np.concatenate(audio))
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    root = tmp_path_factory.mktemp("data") / "set"
+    make_dataset(root)
+    return root
+
+
+@pytest.fixture(scope="module")
+def config_file(tmp_path_factory):
+    path = tmp_path_factory.mktemp("cfg") / "tiny.json"
+    path.write_text(json.dumps(tiny_config().to_dict()))
+    return path
+
+
+@pytest.fixture(scope="module")
+def minilm():
+    from ude_core import text
+
+    try:
+        return text.MiniLMEncoder()
+    except UDEError as e:
+        pytest.skip(str(e))
+
+
+def opts(stage, data, out, **kw):
+    base = dict(batch=4, lr=1e-3, warmup=2, val_every=4, ckpt_every=4, log_every=2, progress=False,
+                threads=1, window=32 if stage == "vq" else None)
+    base.update(kw)
+    return T.TrainOptions(stage, str(data), str(out), **base)
+
+
+def rows(path):
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory, data, config_file, minilm):
+    out = tmp_path_factory.mktemp("model") / "bundle"
+    results = {
+        "vq": T.train(opts("vq", data, out, config=str(config_file), steps=8)),
+        "utt": T.train(opts("utt", data, out, steps=8, adv_start=4, audio_ratio=0.5, text_encoder=minilm)),
+        "dmd": T.train(opts("dmd", data, out, steps=6)),
+    }
+    return out, results
+
+
+# --- the stages ---------------------------------------------------------------------------
+def test_each_stage_writes_log_checkpoint_and_bundle(trained):
+    out, results = trained
+    for stage, steps in (("vq", 8), ("utt", 8), ("dmd", 6)):
+        assert results[stage]["finished"] and results[stage]["step"] == steps
+        d = out / "train" / stage
+        state = json.loads((d / "state.json").read_text())
+        assert state["step"] == steps and state["finished"] and state["world_size"] == 1
+        assert (d / state["model"]).is_file() and (d / state["optim"]).is_file()
+        assert len(list(d.glob("model-*"))) == 1  # older checkpoints are removed
+        log = rows(d / "log.csv")
+        assert [int(r["step"]) for r in log] == list(range(2, steps + 1, 2))
+        assert all(float(r["loss"]) > 0 and float(r["lr"]) > 0 for r in log)
+        assert log[-1]["time"] and any(r[k] for r in log for k in r if k.startswith("val_"))
+    vq_log = rows(out / "train" / "vq" / "log.csv")
+    assert 0 < float(vq_log[-1]["usage"]) <= 1 and float(vq_log[-1]["perplexity"]) >= 1
+    assert int(vq_log[0]["restarted"]) > 0  # the first batch re-initialises the dead codes
+    utt_log = rows(out / "train" / "utt" / "log.csv")
+    assert any(r["acc_text"] for r in utt_log) and any(r["acc_audio"] for r in utt_log)
+    assert not any(r["adv_g"] for r in utt_log[:2]) and all(r["adv_g"] and r["adv_d"] for r in utt_log[2:])
+    tokens = np.load(out / "train" / "tokens.npz")
+    assert tokens["table"].shape[1] == 4 and tokens["tokens"].max() < 32
+
+    bundle = load_bundle(out)
+    assert set(bundle.modules) == {"vq", "mate", "utt", "dmd", "discriminator"}
+    assert bundle.config == tiny_config()
+    assert set(bundle.stats) >= {"motion_mean", "motion_std", "audio_mean", "audio_std"}
+    assert "placeholder" in bundle.card
+
+
+def test_bundle_stats_are_the_datasets(trained, data):
+    out, _ = trained
+    with np.load(Path(data) / "stats.npz") as z:
+        np.testing.assert_allclose(load_bundle(out).stats["motion_std"].numpy(), z["motion_std"])
+
+
+def test_trained_bundle_generates_from_text_and_audio(trained, minilm, tmp_path):
+    import soundfile as sf
+
+    from ude_core.pipeline import UDEPipeline
+
+    out, _ = trained
+    pipe = UDEPipeline(load_bundle(out), text_encoder=minilm)
+    (m,) = pipe.text("a person walks forward", seconds=2.0)
+    assert m.num_frames == 40 and np.isfinite(m.poses).all()
+    (m,) = pipe.text("a dancer spins", seconds=1.0, decoder="dmd", steps=3)
+    assert m.num_frames == 20 and np.isfinite(m.poses).all()
+    sr = 22050
+    y = 0.3 * np.sin(2 * np.pi * 440 * np.arange(sr * 3) / sr)
+    sf.write(tmp_path / "song.wav", y, sr)
+    (m,) = pipe.audio(str(tmp_path / "song.wav"))
+    assert m.num_frames == 60 and np.isfinite(m.poses).all()
+
+
+def test_stage_without_its_vq_is_a_clear_error(data, config_file, tmp_path):
+    for stage in ("utt", "dmd"):
+        with pytest.raises(UDEError, match="needs the trained VQ.*ude train vq") as e:
+            T.train(opts(stage, data, tmp_path / "fresh", config=str(config_file), steps=2))
+        assert "\n" not in str(e.value)
+
+
+def test_other_config_on_an_existing_bundle_is_refused(trained, data):
+    out, _ = trained
+    with pytest.raises(UDEError, match="differs"):
+        T.train(opts("dmd", data, out, config="default", steps=2))
+
+
+# --- resuming -----------------------------------------------------------------------------
+def test_resume_continues_the_step_count_and_the_loss_curve(data, config_file, tmp_path):
+    kw = dict(config=str(config_file), steps=10, restart_every=3, log_every=1, ckpt_every=100)
+    whole = T.train(opts("vq", data, tmp_path / "a", **kw))
+    first = T.train(opts("vq", data, tmp_path / "b", stop_after=4, **kw))
+    assert not first["finished"] and first["stopped"] == "step budget" and first["step"] == 4
+    assert json.loads((tmp_path / "b/train/vq/state.json").read_text())["step"] == 4
+    second = T.train(opts("vq", data, tmp_path / "b", **kw))
+    assert second["finished"] and second["step"] == 10
+    a, b = rows(whole["log"]), rows(second["log"])
+    assert [r["step"] for r in b] == [str(i) for i in range(1, 11)]
+    # model, optimiser, rng streams and the quantizer's restart state all come back
+    for key in ("loss", "rec", "restarted", "usage"):
+        np.testing.assert_allclose([float(r[key]) for r in b], [float(r[key]) for r in a], rtol=1e-5, err_msg=key)
+    assert float(b[-1]["time"]) >= float(b[3]["time"])
+
+    fresh = T.train(opts("vq", data, tmp_path / "b", fresh=True, **{**kw, "steps": 2}))
+    assert fresh["step"] == 2 and [r["step"] for r in rows(fresh["log"])] == ["1", "2"]
+
+
+def test_utt_resume_matches_an_uninterrupted_run(trained, data, minilm, tmp_path):
+    out, _ = trained
+    for name in ("a", "b"):
+        shutil.copytree(out, tmp_path / name, ignore=shutil.ignore_patterns("utt", "dmd"))
+    kw = dict(steps=6, adv_start=2, audio_ratio=0.5, log_every=1, ckpt_every=100, val_every=0, text_encoder=minilm)
+    whole = T.train(opts("utt", data, tmp_path / "a", **kw))
+    T.train(opts("utt", data, tmp_path / "b", stop_after=3, **kw))
+    second = T.train(opts("utt", data, tmp_path / "b", **kw))
+    a, b = rows(whole["log"]), rows(second["log"])
+    assert [r["step"] for r in b] == [str(i) for i in range(1, 7)]
+    np.testing.assert_allclose([float(r["loss"]) for r in b], [float(r["loss"]) for r in a], rtol=1e-4)
+
+
+def test_time_limit_and_sigterm_stop_with_a_checkpoint(data, config_file, tmp_path, monkeypatch):
+    out = tmp_path / "m"
+    code = T.main(["vq", "--data", str(data), "--out", str(out), "--config", str(config_file), "--steps", "50",
+                   "--batch", "2", "--window", "32", "--threads", "1", "--time-limit", "1e-6", "--quiet"])
+    assert code == T.EXIT_STOPPED
+    state = json.loads((out / "train/vq/state.json").read_text())
+    assert state["step"] == 1 and not state["finished"]
+    assert (out / "vq.safetensors").is_file()  # the bundle is written even when stopped early
+
+    original = T._VQStage.train_step
+
+    def terminate_at_step_3(self, step, fresh):
+        if step == 2:
+            os.kill(os.getpid(), signal.SIGTERM)
+        return original(self, step, fresh)
+
+    monkeypatch.setattr(T._VQStage, "train_step", terminate_at_step_3)
+    before = signal.getsignal(signal.SIGTERM)
+    result = T.train(opts("vq", data, out, config=str(config_file), steps=50, batch=2))
+    assert result["stopped"] == "terminated" and result["step"] == 3  # resumed at 1, stopped after step 3
+    assert json.loads((out / "train/vq/state.json").read_text())["step"] == 3
+    assert signal.getsignal(signal.SIGTERM) == before  # the training's handler is gone again
+
+
+def test_tiny_overfit_run_cuts_the_loss(data, config_file, minilm, tmp_path):
+    """MATE + UTT on two one-window text clips: cross-entropy falls by at least 10x (from ~ln 32)."""
+    small = tmp_path / "small"
+    ds = MotionDataset.load(data)
+    clips = [c for c in ds.clips if c.texts and c.length >= 64][:2]
+    frames = np.concatenate([ds.clip_features(c)[:64] for c in clips])
+    MotionDataset.save(small, [dataclasses.replace(c, split="train", start=64 * i, length=64, audio_start=-1,
+                                                   texts=c.texts[:1]) for i, c in enumerate(clips)], frames, None)
+    out = tmp_path / "o"
+    T.train(opts("vq", small, out, config=str(config_file), steps=4))
+    result = T.train(opts("utt", small, out, steps=100, lr=3e-3, warmup=5, batch=4, adv=False, log_every=5,
+                          schedule="constant", text_encoder=minilm))
+    log = rows(result["log"])
+    first, last = float(log[0]["ce_text"]), float(log[-1]["ce_text"])
+    assert first > 2.5 and last < first / 10, (first, last)
+
+
+# --- CLI and several processes ------------------------------------------------------------
+def test_add_train_parser_registers_the_subcommand():
+    import argparse
+
+    p = argparse.ArgumentParser()
+    T.add_train_parser(p.add_subparsers(dest="command"))
+    a = p.parse_args(["train", "utt", "--data", "d", "--out", "o", "--steps", "7", "--no-adv", "--time-limit", "30"])
+    o = T.options_from_args(a)
+    assert (o.stage, o.data, o.out, o.steps, o.adv, o.time_limit) == ("utt", "d", "o", 7, False, 30.0)
+    assert a.func is T.cmd_train
+
+
+def test_ddp_two_gloo_processes(data, config_file, tmp_path):
+    torchrun = shutil.which("torchrun", path=str(Path(sys.executable).parent)) or shutil.which("torchrun")
+    if torchrun is None:
+        pytest.skip("torchrun is not installed")
+    out, probe = tmp_path / "ddp", tmp_path / "probe"
+    probe.mkdir()
+    driver = tmp_path / "driver.py"
+    driver.write_text(textwrap.dedent(f"""
+        import torch, torch.distributed as dist
+        import ude_core.train as T
+        save = T._save_checkpoint
+        def spy(run, st, step, *a, **k):  # weights of every process at each checkpoint
+            total = sum(float(p.double().sum()) for m in st.modules.values() for p in m.parameters())
+            open(f"{probe}/{{run.opts.stage}}-{{step}}-rank{{run.dist.rank}}", "w").write(repr(total))
+            return save(run, st, step, *a, **k)
+        T._save_checkpoint = spy
+
+        class Words:  # stands in for MiniLM, whose import would dominate this test's time
+            id, dim = "minilm-l6-v2", 384
+            def to(self, device):
+                return self
+            def encode(self, texts):
+                g = torch.Generator().manual_seed(sum(map(ord, "".join(texts))))
+                return torch.randn(len(texts), 5, 384, generator=g), torch.ones(len(texts), 5, dtype=torch.bool)
+
+        kw = dict(batch=2, lr=1e-3, warmup=1, val_every=2, ckpt_every=2, log_every=1, progress=False, threads=1)
+        T.train(T.TrainOptions("vq", {str(data)!r}, {str(out)!r}, config={str(config_file)!r}, steps=4,
+                               window=32, restart_every=2, **kw))
+        T.train(T.TrainOptions("utt", {str(data)!r}, {str(out)!r}, steps=4, adv_start=2, audio_ratio=0.5,
+                               text_encoder=Words(), **kw))
+        T.train(T.TrainOptions("dmd", {str(data)!r}, {str(out)!r}, steps=2, **kw))
+        assert dist.is_initialized()  # set up by the first train() call, kept for the others
+    """))
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(REPO)}
+    proc = subprocess.run([torchrun, "--standalone", "--nproc_per_node", "2", str(driver)], env=env, cwd=REPO,
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    for stage, steps in (("vq", 4), ("utt", 4), ("dmd", 2)):
+        state = json.loads((out / "train" / stage / "state.json").read_text())
+        assert state["world_size"] == 2 and state["step"] == steps and state["finished"]
+        assert state["numpy_rng"][0] != state["numpy_rng"][1]  # each process draws its own windows
+        for step in range(2, steps + 1, 2):
+            r0, r1 = ((probe / f"{stage}-{step}-rank{r}").read_text() for r in (0, 1))
+            assert r0 == r1, f"{stage} step {step}: processes hold different weights"
+        assert [int(r["step"]) for r in rows(out / "train" / stage / "log.csv")] == list(range(1, steps + 1))
+    utt = rows(out / "train" / "utt" / "log.csv")  # steps 1, 2, 4 draw text, step 3 music, all with adv
+    assert utt[0]["ce_text"] and utt[2]["ce_audio"] and utt[2]["adv_g"] and utt[3]["adv_d"]
+    assert set(load_bundle(out).modules) == {"vq", "mate", "utt", "dmd", "discriminator"}
