@@ -168,15 +168,6 @@ def test_channels_data_paths_escape_names():
     assert retarget.Channel("torso", '["head_follow"]', 0, np.ones(1)).data_path == 'pose.bones["torso"]["head_follow"]'
 
 
-def test_sample_matches_resample_at_shared_instants():
-    poses, trans = random_motion(30)
-    m = Motion(20.0, trans, poses * 0.3)
-    r = m.resample(30.0)
-    t, p = retarget.sample(m, np.arange(r.num_frames) / 30.0)
-    np.testing.assert_allclose(t, r.trans, atol=1e-5)
-    np.testing.assert_allclose(rot.axis_angle_to_matrix(p), rot.axis_angle_to_matrix(r.poses.astype(np.float64)), atol=1e-5)
-
-
 # --- mapping presets ----------------------------------------------------------------------
 
 def _mixamo_names(prefix):
@@ -244,6 +235,23 @@ def test_preset_round_trip_and_user_override(tmp_path):
     (tmp_path / "mixamo.json").write_text(json.dumps({"name": "Mine", "bones": {"Pelvis": "X"}}))
     merged = mp.load_presets(mp.bundled_dir(), tmp_path)
     assert next(q for q in merged if q.key == "mixamo").name == "Mine"
+
+
+def test_saving_never_replaces_a_preset_unasked(tmp_path):
+    mp.save_preset(tmp_path, mp.Preset("Hero", {"Pelvis": "hips"}))
+    with pytest.raises(UDEError, match="already exists"):
+        mp.save_preset(tmp_path, mp.Preset("Hero", {"Pelvis": "other"}))
+    assert mp.load_preset(tmp_path / "hero.json").bones == {"Pelvis": "hips"}
+    mp.save_preset(tmp_path, mp.Preset("Hero", {"Pelvis": "other"}), overwrite=True)
+    assert mp.load_preset(tmp_path / "hero.json").bones == {"Pelvis": "other"}
+
+
+def test_one_broken_user_preset_does_not_hide_the_others(tmp_path):
+    (tmp_path / "broken.json").write_text("{")
+    problems = []
+    presets = mp.load_presets(mp.bundled_dir(), tmp_path, problems=problems)
+    assert any(p.key == "mixamo" for p in presets) and not any(p.key == "broken" for p in presets)
+    assert len(problems) == 1 and "broken.json" in problems[0]
 
 
 @pytest.mark.parametrize("text,match", [

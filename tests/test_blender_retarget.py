@@ -86,7 +86,7 @@ def test_mixamo_a_pose(addon, monkeypatch, prefix):
     start = np.array(rig.matrix_world @ hips.head)
     scene.frame_set(place.last)
     end = np.array(rig.matrix_world @ hips.head)
-    trans, _ = __import__("ude_blender.retarget", fromlist=["sample"]).sample(motion, place.times(30)[[0, -1]])
+    trans, _ = motion.sample_at(place.times(30)[[0, -1]])
     smpl_travel = trans[1, 2] - trans[0, 2]  # forward, SMPL +Z
     assert -(end[1] - start[1]) == pytest.approx(1.15 * smpl_travel, rel=0.02)  # the rig faces -Y
 

@@ -148,7 +148,7 @@ def limb_errors(obj, bones: dict[str, str], motion, frames, times, skip=()) -> n
     from ude_core import rotations as rot
     from ude_core.skeleton import Skeleton, forward_kinematics
 
-    trans, poses = retarget.sample(motion, times)
+    trans, poses = motion.sample_at(times)
     pos, _ = forward_kinematics(rot.axis_angle_to_matrix(poses), trans, Skeleton().offsets)
     C = retarget.Y_UP_TO_Z_UP
     pairs = []

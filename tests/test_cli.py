@@ -103,3 +103,23 @@ def test_console_script_runs_without_traceback(tmp_path):
     r = subprocess.run([sys.executable, "-m", "ude_core.cli", "info", str(tmp_path / "none.npz")],
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and r.stderr.startswith("ude: error:") and "Traceback" not in r.stderr
+
+
+def test_init_never_replaces_an_existing_model(model, capsys):
+    before = (model / "utt.safetensors").read_bytes()
+    code, _, err = run(capsys, "init", model)
+    assert code == 2 and "already exists" in err
+    assert (model / "utt.safetensors").read_bytes() == before
+
+
+def test_command_line_options_override_the_job_file(model, tmp_path, capsys):
+    (tmp_path / "job.toml").write_text('seed = 1\nsamples = 1\nout = "o.npz"\n'
+                                       '[[segments]]\nkind = "text"\nprompt = "walk"\nseconds = 1\n')
+    code, _, err = run(capsys, "generate", "--model", model, "--job", tmp_path / "job.toml", "--samples", 2)
+    assert code == 0, err
+    assert (tmp_path / "o-1.npz").is_file() and (tmp_path / "o-2.npz").is_file()
+
+
+def test_absurd_seed_is_a_clear_error(model, capsys):
+    code, _, err = run(capsys, "generate", "--model", model, "--text", "x", "--seed", str(2 ** 70))
+    assert code == 2 and "seed" in err and "Traceback" not in err

@@ -54,3 +54,12 @@ def test_validator_rejects_a_broken_manifest(tmp_path):
     text = (folder / "blender_manifest.toml").read_text().replace('blender_version_min = "4.2.0"', "")
     (folder / "blender_manifest.toml").write_text(text)
     assert _validate(folder).returncode != 0
+
+
+def test_assemble_refuses_to_replace_a_folder_that_is_not_a_build(tmp_path):
+    precious = tmp_path / "work"
+    precious.mkdir()
+    (precious / "notes.txt").write_text("mine")
+    with pytest.raises(SystemExit):
+        build_extension.assemble(precious)
+    assert (precious / "notes.txt").read_text() == "mine"

@@ -103,6 +103,13 @@ def test_resample_keeps_duration_and_endpoints():
     r = m.resample(20)
     assert r.num_frames == 21 and r.fps == 20
     np.testing.assert_allclose(r.joints()[[0, -1]], m.joints()[[0, -1]], atol=1e-5)
+    # 10 s at 20 fps is 10 s at 60 fps: 600 frames, and a segment ending at the end still does
+    ten = random_motion(t=200, fps=20)
+    ten.segments = np.array([[0, 80, 0], [80, 200, 1]])
+    up = ten.resample(60)
+    assert up.num_frames == 600 and up.segments.tolist() == [[0, 240, 0], [240, 600, 1]]
+    np.testing.assert_allclose(up.joints()[::3][:-1], ten.joints()[:-1], atol=1e-5)
+    np.testing.assert_allclose(up.joints()[-3:], np.repeat(ten.joints()[-1:], 3, 0), atol=1e-5)  # end holds
     # a frame between two source frames lies between their rotations (slerp, not lerp of axis-angle)
     mid = m.resample(60)
     q0, q1, qm = (rot.axis_angle_to_quat(x.astype(np.float64)) for x in (m.poses[3], m.poses[4], mid.poses[7]))

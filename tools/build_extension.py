@@ -23,8 +23,10 @@ IGNORE = shutil.ignore_patterns("__pycache__", "*.pyc", "tests")
 
 
 def assemble(dest: Path) -> Path:
-    """Lay the extension out in `dest` (replaced if present) and return it."""
+    """Lay the extension out in `dest` (a previous build there is replaced) and return it."""
     if dest.exists():
+        if not (dest / "blender_manifest.toml").is_file():
+            sys.exit(f"build_extension: {dest} exists and is not a previous build; refusing to replace it")
         shutil.rmtree(dest)
     shutil.copytree(ROOT / "ude_blender", dest, ignore=IGNORE)
     shutil.copytree(ROOT / "ude_core", dest / "ude_core", ignore=IGNORE)
@@ -34,7 +36,9 @@ def assemble(dest: Path) -> Path:
         shutil.copytree(presets, dest / "rig_presets", ignore=IGNORE)
     model = ROOT / "assets" / "ude-default"  # pipeline.default_model_dir looks for it here
     if (model / "config.json").is_file():
-        shutil.copytree(model, dest / "assets" / "ude-default", ignore=IGNORE)
+        # inference needs no discriminator: it is only used in training
+        skip = shutil.ignore_patterns("__pycache__", "*.pyc", "discriminator.safetensors", "train")
+        shutil.copytree(model, dest / "assets" / "ude-default", ignore=skip)
     return dest
 
 

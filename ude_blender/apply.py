@@ -93,7 +93,7 @@ def prepare(obj, m: mp.Mapping, view_layer=None) -> retarget.Plan:
 
 def write_motion(obj, p: retarget.Plan, motion, frames: np.ndarray, times: np.ndarray, name: str,
                  in_place: bool = False, properties=None) -> tuple[keys.ActionWriter, int]:
-    trans, poses = retarget.sample(motion, times)
+    trans, poses = motion.sample_at(times)
     solution = retarget.solve(p, poses, trans, in_place=in_place)
     channels = retarget.channels(p, solution, properties)
     writer = keys.ActionWriter(obj, name)

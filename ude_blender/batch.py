@@ -30,6 +30,7 @@ import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from . import engine
 from .engine import Options, Segment, UDEError, job as jobmod
 
 EXIT_USER_ERROR = 2
@@ -57,22 +58,7 @@ class Task:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m ude_blender.batch",
                                 description="Generate UDE motion onto a rig, headless.")
-    g = p.add_argument_group("generation (as `ude generate`)")
-    g.add_argument("--text", help="a prompt, e.g. 'a person waves with the left hand'")
-    g.add_argument("--seconds", type=float, default=4.0, help="length of the text segment (default 4)")
-    g.add_argument("--audio", help="a music file; after the text segment if both are given")
-    g.add_argument("--start", type=float, help="seconds into the audio file to start (default 0)")
-    g.add_argument("--end", type=float, help="seconds into the audio file to end (default: its end)")
-    g.add_argument("--job", help="a TOML job file (schema: ude_core.job) with any list of jobs")
-    g.add_argument("--seed", type=int, default=0)
-    g.add_argument("--samples", type=int, default=1, help="motions per job; the first is the active action")
-    g.add_argument("--decoder", choices=("vq", "dmd"), default="vq")
-    g.add_argument("--steps", type=int, default=20)
-    g.add_argument("--temperature", type=float, default=1.0)
-    g.add_argument("--top-k", type=int)
-    g.add_argument("--top-p", type=float)
-    g.add_argument("--model", help="model bundle folder (default: the shipped model)")
-    g.add_argument("--text-weights", help="CLIP weights, for a model trained with CLIP")
+    engine.module("cli").add_generate_arguments(p.add_argument_group("generation (as `ude generate`)"))
     b = p.add_argument_group("Blender")
     b.add_argument("--rig", default="smpl", help="smpl (a new SMPL armature) or FILE.blend[:OBJECT]")
     b.add_argument("--body", choices=("stand-in", "smpl", "none"), default="stand-in",
@@ -129,9 +115,9 @@ def tasks_from_args(a) -> list[Task]:
     body = {"stand-in": "STAND_IN", "smpl": "SMPL", "none": "NONE"}[a.body]
     common = dict(rig=a.rig, fps=a.fps, in_place=a.in_place, nla=a.nla, body=body,
                   render_size=parse_size(a.render_size))
+    cli = engine.module("cli")
+    segments = cli.segments_from_args(a)
     if a.job:
-        if a.text or a.audio:
-            raise UDEError("give either --job or --text/--audio, not both")
         jobs = jobmod.load_job_file(a.job)
         base = Path(a.job).resolve().parent
         i, n = parse_shard(a.shard)
@@ -141,7 +127,7 @@ def tasks_from_args(a) -> list[Task]:
             unknown = set(job.extra) - _JOB_KEYS
             if unknown:
                 raise UDEError(f"{where}: unknown key(s) {', '.join(sorted(unknown))}")
-            task = Task(job.segments, job.options, name=f"job {k}", **common)
+            task = Task(job.segments, cli.options_from_args(a, job.options), name=f"job {k}", **common)
             extra = job.extra
 
             def rel(value, key):
@@ -158,7 +144,10 @@ def tasks_from_args(a) -> list[Task]:
             if job.out:
                 _route(task, job.out, where)
             if "fps" in extra:
-                task.fps = float(extra["fps"])
+                fps = extra["fps"]
+                if isinstance(fps, bool) or not isinstance(fps, (int, float)) or not 1 <= fps <= 1000:
+                    raise UDEError(f"{where}.fps must be a frame rate between 1 and 1000, got {fps!r}")
+                task.fps = float(fps)
             for key in ("in_place", "nla"):
                 if key in extra:
                     if not isinstance(extra[key], bool):
@@ -177,16 +166,7 @@ def tasks_from_args(a) -> list[Task]:
         return tasks
     if a.shard:
         raise UDEError("--shard needs --job")
-    segments = []
-    if a.text is not None:
-        segments.append(Segment("text", prompt=a.text, seconds=a.seconds))
-    if a.audio is not None:
-        segments.append(Segment("audio", path=os.path.abspath(a.audio), start=a.start, end=a.end))
-    if not segments:
-        raise UDEError("nothing to generate: give --text, --audio or --job")
-    options = Options(seed=a.seed, samples=a.samples, decoder=a.decoder, steps=a.steps,
-                      temperature=a.temperature, top_k=a.top_k, top_p=a.top_p)
-    task = Task(tuple(segments), options, **common)
+    task = Task(segments, cli.options_from_args(a), **common)
     for path in ([a.out] if a.out else []) + a.export + ([a.render] if a.render else []):
         _route(task, path, "command line")
     return [task]

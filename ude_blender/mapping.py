@@ -109,13 +109,19 @@ def load_preset(path: str | Path) -> Preset:
     return parse_preset(doc, str(path), path.stem)
 
 
-def load_presets(*folders: str | Path | None) -> list[Preset]:
-    """Presets from the folders in order (a later folder's file replaces an earlier one's)."""
+def load_presets(*folders: str | Path | None, problems: list[str] | None = None) -> list[Preset]:
+    """Presets from the folders in order (a later folder's file replaces an earlier one's).
+    An unreadable file is skipped, its one-line reason added to `problems`, so one bad
+    user preset never blocks the others."""
     found: dict[str, Preset] = {}
     for folder in folders:
         if folder and Path(folder).is_dir():
             for path in sorted(Path(folder).glob("*.json")):
-                found[path.stem] = load_preset(path)
+                try:
+                    found[path.stem] = load_preset(path)
+                except UDEError as e:
+                    if problems is not None:
+                        problems.append(str(e))
     return sorted(found.values(), key=lambda p: (p.priority, p.key))
 
 
@@ -126,10 +132,12 @@ def slug(name: str) -> str:
     return s[:64]
 
 
-def save_preset(folder: str | Path, preset: Preset) -> Path:
+def save_preset(folder: str | Path, preset: Preset, overwrite: bool = False) -> Path:
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     path = folder / f"{slug(preset.name)}.json"
+    if path.exists() and not overwrite:
+        raise UDEError(f"a preset named {path.stem!r} already exists (tick Overwrite to replace it)")
     with errors.atomic_output(path) as tmp:
         tmp.write_text(json.dumps(preset.to_json(), indent=2) + "\n", encoding="utf-8")
     return path

@@ -27,7 +27,11 @@ POLL_SECONDS = 0.1
 # --- gathering a request on the main thread ----------------------------------------------
 
 def presets() -> list[mp.Preset]:
-    return mp.load_presets(mp.bundled_dir(), prefs.user_dir("rig_presets", create=False))
+    problems: list[str] = []
+    found = mp.load_presets(mp.bundled_dir(), prefs.user_dir("rig_presets", create=False), problems=problems)
+    for line in problems:  # skipped, not fatal: one bad file must not hide the others
+        print(f"UDE: skipped mapping preset: {line}")
+    return found
 
 
 def mapping_from_table(obj, all_presets=None) -> mp.Mapping | None:
@@ -447,6 +451,7 @@ class UDE_OT_save_preset(bpy.types.Operator):
     bl_description = "Save the bone mapping table as a preset for other rigs named the same way"
 
     name: StringProperty(name="Name", default="My rig")
+    overwrite: BoolProperty(name="Overwrite", description="Replace a preset of the same name", default=False)
 
     @classmethod
     def poll(cls, context):
@@ -462,7 +467,7 @@ class UDE_OT_save_preset(bpy.types.Operator):
         preset = mp.Preset(self.name, m.bones, m.root, m.geometry, m.properties,
                            f"saved from {obj.name}", 50, mp.slug(self.name) if self.name.strip() else "")
         try:
-            path = mp.save_preset(prefs.user_dir("rig_presets"), preset)
+            path = mp.save_preset(prefs.user_dir("rig_presets"), preset, overwrite=self.overwrite)
         except (UDEError, OSError) as e:
             self.report({"ERROR"}, one_line(e))
             return {"CANCELLED"}

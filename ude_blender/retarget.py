@@ -391,22 +391,3 @@ def channels(p: Plan, s: Solution, properties: dict[str, dict[str, float]] | Non
     return out
 
 
-# --- time --------------------------------------------------------------------------------
-
-def sample(motion, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Translation (K,3) and axis-angle poses (K,24,3) at `times` seconds.
-
-    The same interpolation as Motion.resample (linear, slerp), but at any instants, so
-    keys land on whole scene frames while a segment's start lands exactly on the frame
-    its sound strip starts at.
-    """
-    t = np.clip(np.asarray(times, dtype=np.float64) * motion.fps, 0, motion.num_frames - 1)
-    if motion.num_frames < 2:
-        idx = np.zeros(len(t), dtype=int)
-        return motion.trans[idx].astype(np.float64), motion.poses[idx].astype(np.float64)
-    i0 = np.clip(np.floor(t).astype(int), 0, motion.num_frames - 2)
-    w = t - i0
-    trans = motion.trans[i0] * (1 - w[:, None]) + motion.trans[i0 + 1] * w[:, None]
-    q = rot.axis_angle_to_quat(motion.poses.astype(np.float64))
-    qs = rot.quat_slerp(q[i0], q[i0 + 1], np.broadcast_to(w[:, None], (len(t), q.shape[1])))
-    return trans.astype(np.float64), rot.quat_to_axis_angle(qs)

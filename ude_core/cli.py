@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 from .errors import UDEError
@@ -58,11 +59,14 @@ def _describe_motion_file(path: Path) -> dict:
         from .retarget import detect_mapping
 
         bvh = read_bvh(path)
-        mapping = detect_mapping(bvh.names, bvh.parents, bvh.offsets)
+        try:
+            mapping = {smpl: bvh.names[j] for smpl, j in detect_mapping(bvh.names, bvh.parents, bvh.offsets).items()}
+        except UDEError as e:
+            mapping = f"none ({e})"
         return {"file": str(path), "format": "bvh", "joints": len(bvh.names),
                 "channels": int(sum(len(c) for c in bvh.channels)), "frames": bvh.num_frames,
                 "fps": round(1.0 / bvh.frame_time, 4), "seconds": round(bvh.num_frames * bvh.frame_time, 3),
-                "smpl_mapping": {smpl: bvh.names[j] for smpl, j in mapping.items()}}
+                "smpl_mapping": mapping}
     motion = _motion_from(path, None)
     info = {"file": str(path), "format": "npz", "frames": motion.num_frames, "fps": motion.fps,
             "seconds": round(motion.seconds, 3)}
@@ -124,13 +128,59 @@ def _write_motions(motions, out: Path) -> list[Path]:
     return paths
 
 
-def _jobs_from_args(a):
-    from .job import Job, Options, Segment, load_job_file
+def add_generate_arguments(g) -> None:
+    """The options of `ude generate` (also taken by the add-on's headless batch)."""
+    g.add_argument("--text", help="a prompt, e.g. 'a person waves with the left hand'")
+    g.add_argument("--seconds", type=float, default=4.0, help="length of the text segment (default 4)")
+    g.add_argument("--audio", help="a music file (wav, ogg, flac); after the text segment if both are given")
+    g.add_argument("--start", type=float, help="seconds into the audio file to start (default 0)")
+    g.add_argument("--end", type=float, help="seconds into the audio file to end (default: its end)")
+    g.add_argument("--job", help="a TOML job file with any list of segments")
+    g.add_argument("--seed", type=int, help="random seed (default 0; overrides a job file's)")
+    g.add_argument("--samples", type=int, help="number of different motions (default 1)")
+    g.add_argument("--decoder", choices=("vq", "dmd"), help="vq: fast (default); dmd: diffusion, diverse")
+    g.add_argument("--steps", type=int,
+                   help="diffusion steps for --decoder dmd (default: the model's; 1000 = full DDPM)")
+    g.add_argument("--temperature", type=float)
+    g.add_argument("--top-k", type=int)
+    g.add_argument("--top-p", type=float)
+    g.add_argument("--model", help="model bundle folder (default: the model shipped in assets/)")
+    g.add_argument("--text-weights", help="CLIP ViT-B/32 weights, for a model trained with CLIP")
 
+
+def options_from_args(a, base=None):
+    """`base` (default Options()) with the sampling options given on the command line."""
+    from .job import Options
+
+    given = {"seed": a.seed, "samples": a.samples, "decoder": a.decoder, "steps": a.steps,
+             "temperature": a.temperature, "top_k": a.top_k, "top_p": a.top_p}
+    return replace(base or Options(), **{k: v for k, v in given.items() if v is not None}).validate()
+
+
+def segments_from_args(a) -> tuple:
+    """--text and/or --audio as segments (text first); () when neither is given."""
+    import os
+
+    from .job import Segment
+
+    if a.job and (a.text is not None or a.audio is not None):
+        raise UDEError("give either --job or --text/--audio, not both")
+    segments = []
+    if a.text is not None:
+        segments.append(Segment("text", prompt=a.text, seconds=a.seconds))
+    if a.audio is not None:
+        segments.append(Segment("audio", path=os.path.abspath(a.audio), start=a.start, end=a.end))
+    if not segments and not a.job:
+        raise UDEError("nothing to generate: give --text, --audio or --job")
+    return tuple(segments)
+
+
+def _jobs_from_args(a):
+    from .job import Job, load_job_file
+
+    segments = segments_from_args(a)
     if a.job:
-        if a.text or a.audio:
-            raise UDEError("give either --job or --text/--audio, not both")
-        jobs = load_job_file(a.job)
+        jobs = [Job(j.segments, options_from_args(a, j.options), j.out, j.extra) for j in load_job_file(a.job)]
         for i, job in enumerate(jobs):
             if job.extra:
                 raise UDEError(f"{a.job}: jobs[{i}]: unknown key(s) {', '.join(sorted(job.extra))}")
@@ -142,16 +192,7 @@ def _jobs_from_args(a):
             if not job.out:
                 raise UDEError(f"{a.job}: jobs[{i}] has no `out` and no --out was given")
         return jobs
-    segments = []
-    if a.text is not None:
-        segments.append(Segment("text", prompt=a.text, seconds=a.seconds))
-    if a.audio is not None:
-        segments.append(Segment("audio", path=a.audio, start=a.start, end=a.end))
-    if not segments:
-        raise UDEError("nothing to generate: give --text, --audio or --job")
-    options = Options(seed=a.seed, samples=a.samples, decoder=a.decoder, steps=a.steps,
-                      temperature=a.temperature, top_k=a.top_k, top_p=a.top_p)
-    return [Job(tuple(segments), options, a.out or "motion.npz")]
+    return [Job(segments, options_from_args(a), a.out or "motion.npz")]
 
 
 def cmd_generate(a) -> int:
@@ -195,6 +236,8 @@ def cmd_init(a) -> int:
     from .bundle import init_bundle
     from .config import config_by_name
 
+    if Path(a.out).exists() and not a.force:
+        raise UDEError(f"{a.out} already exists; refusing to replace it with random weights (use --force)")
     init_bundle(a.out, config_by_name(a.config), seed=a.seed)
     print(f"{a.out}: randomly initialised '{a.config}' model")
     return 0
@@ -220,21 +263,7 @@ def build_parser() -> argparse.ArgumentParser:
     i.set_defaults(func=cmd_info)
 
     g = sub.add_parser("generate", help="generate motion from text, audio or a job file")
-    g.add_argument("--text", help="a prompt, e.g. 'a person waves with the left hand'")
-    g.add_argument("--seconds", type=float, default=4.0, help="length of the text segment (default 4)")
-    g.add_argument("--audio", help="a music file (wav, ogg, flac); after the text segment if both are given")
-    g.add_argument("--start", type=float, help="seconds into the audio file to start (default 0)")
-    g.add_argument("--end", type=float, help="seconds into the audio file to end (default: its end)")
-    g.add_argument("--job", help="a TOML job file with any list of segments")
-    g.add_argument("--seed", type=int, default=0)
-    g.add_argument("--samples", type=int, default=1, help="number of different motions")
-    g.add_argument("--decoder", choices=("vq", "dmd"), default="vq", help="vq: fast; dmd: diffusion, diverse")
-    g.add_argument("--steps", type=int, default=20, help="diffusion steps for --decoder dmd (1000 = full DDPM)")
-    g.add_argument("--temperature", type=float, default=1.0)
-    g.add_argument("--top-k", type=int)
-    g.add_argument("--top-p", type=float)
-    g.add_argument("--model", help="model bundle folder (default: the model shipped in assets/)")
-    g.add_argument("--text-weights", help="CLIP ViT-B/32 weights, for a model trained with CLIP")
+    add_generate_arguments(g)
     g.add_argument("--out", help="output .npz or .bvh (default motion.npz)")
     g.set_defaults(func=cmd_generate)
 
@@ -242,6 +271,7 @@ def build_parser() -> argparse.ArgumentParser:
     n.add_argument("out")
     n.add_argument("--config", default="default", help="default or paper")
     n.add_argument("--seed", type=int, default=0)
+    n.add_argument("--force", action="store_true", help="replace an existing bundle folder")
     n.set_defaults(func=cmd_init)
 
     from .data import add_data_parser

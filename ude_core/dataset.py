@@ -8,8 +8,9 @@ A dataset folder (written by `ude data build`, or by the HumanML3D / AIST++ load
     stats.npz         motion_mean/std and audio_mean/std over the train split
     splits.json       clip names per split (so a rebuild keeps the split)
 
-Training windows are cropped at random and turned to face +Z at their first frame,
-so the model always starts from the same heading, as generation does.
+Training windows are cropped at random and turned to face +Z at their first frame
+(and, in the ude75 layout, moved to start over the origin), so the model always starts
+from the same heading, as generation does.
 """
 
 from __future__ import annotations
@@ -50,7 +51,6 @@ class Batch:
     motion: np.ndarray  # (B, T, D) normalised features, zero past each length
     lengths: np.ndarray  # (B,) valid frames, multiples of 4
     texts: list[str]
-    audio: np.ndarray | None = None  # (B, 3T, 438) normalised, when asked for
     clips: list[Clip] = field(default_factory=list)
 
     def mask(self) -> np.ndarray:
@@ -58,10 +58,14 @@ class Batch:
 
 
 def face_forward(features: np.ndarray, frame_repr: str) -> np.ndarray:
-    """Turn a rot6d window about +Y so its first frame faces +Z (velocities are already
-    in the heading frame, so only the root rotation changes)."""
-    if frame_repr != "rot6d":
-        return features
+    """Turn a window about +Y so its first frame faces +Z. In rot6d only the root
+    rotation changes (velocities are in the heading frame); in ude75 the whole window
+    is turned and moved so that it starts over the origin."""
+    if frame_repr == "ude75":
+        from .motion import Motion
+
+        m = Motion.from_frames(features).canonicalize(floor=False)
+        return m.to_frames().astype(np.float32)
     out = features.copy()
     cols = out[:, 3:9].reshape(-1, 2, 3)  # root matrix columns 0 and 1
     r0 = rot.sixd_to_matrix(features[0, 3:9].astype(np.float64))
@@ -134,30 +138,24 @@ class MotionDataset:
             raise UDEError(f"clip {clip.name} has no music")
         return np.asarray(self.audio[clip.audio_start:clip.audio_start + clip.length * AUDIO_PER_FRAME])
 
-    def sample(self, clips: list[Clip], batch: int, frames: int, rng: np.random.Generator,
-               audio: bool = False, min_frames: int = 16) -> Batch:
-        """Random windows of at most `frames` frames (multiples of 4), one text per clip."""
+    def sample(self, clips: list[Clip], batch: int, frames: int, rng: np.random.Generator) -> Batch:
+        """Random windows of at most `frames` frames (whole tokens), one text per clip."""
         if not clips:
             raise UDEError("no clips to sample from")
         picks = [clips[i] for i in rng.integers(0, len(clips), batch)]
-        d = self.motion.shape[1]
-        out = np.zeros((batch, frames, d), dtype=np.float32)
+        out = np.zeros((batch, frames, self.motion.shape[1]), dtype=np.float32)
         lengths = np.zeros(batch, dtype=np.int64)
-        sound = np.zeros((batch, frames * AUDIO_PER_FRAME, self.audio.shape[1]), np.float32) if audio else None
         texts = []
         for i, clip in enumerate(picks):
             n = min(frames, clip.length) // 4 * 4
-            if n < min(min_frames, clip.length // 4 * 4) or n == 0:
+            if n == 0:
                 raise UDEError(f"clip {clip.name} is shorter than one motion token")
             s = int(rng.integers(0, clip.length - n + 1))
             window = face_forward(np.asarray(self.motion[clip.start + s:clip.start + s + n]), self.frame_repr)
             out[i, :n] = self.normalise_motion(window)
             lengths[i] = n
             texts.append(clip.texts[int(rng.integers(0, len(clip.texts)))] if clip.texts else "")
-            if audio:
-                a = clip.audio_start + s * AUDIO_PER_FRAME
-                sound[i, :n * AUDIO_PER_FRAME] = self.normalise_audio(np.asarray(self.audio[a:a + n * AUDIO_PER_FRAME]))
-        return Batch(out, lengths, texts, sound, picks)
+        return Batch(out, lengths, texts, picks)
 
 
 def compute_stats(clips: list[Clip], motion: np.ndarray, audio: np.ndarray | None) -> dict[str, np.ndarray]:

@@ -77,7 +77,7 @@ class Options:
     seed: int = 0
     samples: int = 1
     decoder: str = "vq"  # "vq" (fast, deterministic) or "dmd" (diffusion, diverse)
-    steps: int = 20  # DDIM steps for the diffusion decoder; 1000 = full DDPM
+    steps: int | None = None  # diffusion steps (DDIM below the model's 1000; all = DDPM); None: the model's
     temperature: float = 1.0
     top_k: int | None = None
     top_p: float | None = None
@@ -87,7 +87,9 @@ class Options:
             raise UDEError(f"decoder must be 'vq' or 'dmd', got {self.decoder!r}")
         if not 1 <= self.samples <= 64:
             raise UDEError(f"samples must be between 1 and 64, got {self.samples}")
-        if not 1 <= self.steps <= 1000:
+        if not 0 <= self.seed < 2 ** 63:
+            raise UDEError(f"seed must be between 0 and 2**63 - 1, got {self.seed}")
+        if self.steps is not None and not 1 <= self.steps <= 1000:
             raise UDEError(f"steps must be between 1 and 1000, got {self.steps}")
         if not (math.isfinite(self.temperature) and self.temperature > 0):
             raise UDEError(f"temperature must be positive, got {self.temperature}")

@@ -65,27 +65,35 @@ class Motion:
         return cls(fps, frames[:, :3], frames[:, 3:].reshape(-1, NUM_JOINTS, 3), **kw)
 
     # --- edits; each returns a new Motion ---------------------------------------------
-    def resample(self, fps: float) -> "Motion":
-        """Linear for translation, slerp for rotations; keeps the clip's duration."""
-        if fps <= 0:
-            raise UDEError(f"target fps must be positive, got {fps}")
-        if abs(fps - self.fps) < 1e-9 or self.num_frames < 2:
-            return replace(self, fps=fps)
-        duration = (self.num_frames - 1) / self.fps
-        t = np.arange(int(np.floor(duration * fps + 1e-6)) + 1) * self.fps / fps
-        i0 = np.clip(np.floor(t).astype(int), 0, self.num_frames - 2)
-        w = (t - i0).astype(np.float64)
-        trans = self.trans[i0] * (1 - w[:, None]) + self.trans[i0 + 1] * w[:, None]
+    def sample_at(self, times) -> tuple[np.ndarray, np.ndarray]:
+        """Translation (K,3) and axis-angle poses (K,24,3) at any instants (seconds):
+        linear for translation, slerp for rotations; outside the clip the end poses hold."""
+        f = np.clip(np.asarray(times, dtype=np.float64) * self.fps, 0, self.num_frames - 1)
+        i0 = np.clip(np.floor(f).astype(int), 0, max(self.num_frames - 2, 0))
+        i1 = np.minimum(i0 + 1, self.num_frames - 1)
+        w = f - i0
+        trans = self.trans[i0] * (1 - w[:, None]) + self.trans[i1] * w[:, None]
         q = rot.axis_angle_to_quat(self.poses.astype(np.float64))
-        qs = rot.quat_slerp(q[i0], q[i0 + 1], np.broadcast_to(w[:, None], (len(t), NUM_JOINTS)))
+        qs = rot.quat_slerp(q[i0], q[i1], np.broadcast_to(w[:, None], (len(f), NUM_JOINTS)))
+        return trans.astype(np.float64), rot.quat_to_axis_angle(qs)
+
+    def resample(self, fps: float) -> "Motion":
+        """The same duration (frames / fps) at another frame rate; segments follow."""
+        if not fps > 0:
+            raise UDEError(f"target fps must be positive, got {fps}")
+        if abs(fps - self.fps) < 1e-9:
+            return replace(self, fps=fps)
+        n = max(1, round(self.num_frames * fps / self.fps))
+        trans, poses = self.sample_at(np.arange(n) / fps)
         segments = None
         if self.segments is not None:
-            segments = np.round(self.segments * [fps / self.fps, fps / self.fps, 1]).astype(np.int64)
-        return replace(self, fps=fps, trans=trans, poses=rot.quat_to_axis_angle(qs),
-                       segments=segments, tokens=None)
+            scale = [fps / self.fps, fps / self.fps, 1]
+            segments = np.minimum(np.round(self.segments * scale), [n, n, 1]).astype(np.int64)
+        return replace(self, fps=fps, trans=trans, poses=poses, segments=segments, tokens=None)
 
-    def canonicalize(self) -> "Motion":
-        """First frame faces +Z with its pelvis over the origin; lowest foot on the floor."""
+    def canonicalize(self, floor: bool = True) -> "Motion":
+        """First frame faces +Z with its pelvis over the origin; with `floor`, the lowest
+        foot of the whole clip touches y = 0 (heights are kept otherwise)."""
         joints = self.joints()
         across = joints[0, 1] - joints[0, 2] + joints[0, 16] - joints[0, 17]  # right -> left
         yaw = np.arctan2(across[2], across[0])  # angle that turns `across` onto +X
@@ -94,8 +102,8 @@ class Motion:
         poses = self.poses.copy()
         poses[:, 0] = rot.matrix_to_axis_angle(turn @ root)
         trans = (self.trans - self.trans[0] * [1, 0, 1]) @ turn.T
-        floor = (joints[:, FOOT_JOINTS, 1]).min()
-        trans[:, 1] -= floor
+        if floor:
+            trans[:, 1] -= joints[:, FOOT_JOINTS, 1].min()
         return replace(self, trans=trans, poses=poses)
 
     def mirror(self) -> "Motion":

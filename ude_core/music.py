@@ -32,10 +32,8 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from . import rotations as rot
 from .errors import UDEError
 from .motion import Motion
-from .skeleton import NUM_JOINTS
 
 SAMPLE_RATE = 30720
 BPM_RANGE = (70.0, 180.0)
@@ -347,15 +345,14 @@ def motion_beat_times(motion: Motion) -> np.ndarray:
     return motion_beats(resample_joints(motion.joints(), motion.fps, EVAL_FPS)) / EVAL_FPS
 
 
-def motion_bas(motion: Motion, music_beat_times, seconds: float | None = None) -> float:
-    """Beat Align Score of `motion` against music beats (seconds), on 60 fps frames.
-    Only music beats within the motion's duration (or `seconds`) count."""
-    duration = motion.num_frames / motion.fps if seconds is None else seconds
-    music = np.asarray(music_beat_times, dtype=np.float64)
-    music = music[(music >= 0) & (music <= duration)]
-    from .metrics import beat_align_score
+def motion_bas(motion: Motion, music_beat_times) -> float:
+    """Beat Align Score of `motion` against music beats given in seconds: the evaluation's
+    `metrics.music_beat_align_score`, so the data build and `ude eval` report one number."""
+    from .metrics import music_beat_align_score
 
-    return beat_align_score(music * EVAL_FPS, motion_beat_times(motion) * EVAL_FPS) or 0.0
+    beats = np.asarray(music_beat_times, dtype=np.float64) * EVAL_FPS
+    score = music_beat_align_score(motion.joints(), motion.fps, beats, music_fps=EVAL_FPS)
+    return 0.0 if score is None else score
 
 
 def natural_tempo(beat_times: np.ndarray) -> float | None:
@@ -424,14 +421,8 @@ def time_warp(motion: Motion, src_times, dst_times, fps: float | None = None,
         t = np.interp(tau, warp_map(src, dst, fine, smooth=True), fine)
     else:
         t = np.interp(tau, dst, src)
-    f = np.clip(t * motion.fps, 0, motion.num_frames - 1)
-    i0 = np.clip(np.floor(f).astype(int), 0, max(motion.num_frames - 2, 0))
-    i1 = np.minimum(i0 + 1, motion.num_frames - 1)
-    w = f - i0
-    trans = motion.trans[i0] * (1 - w[:, None]) + motion.trans[i1] * w[:, None]
-    q = rot.axis_angle_to_quat(motion.poses.astype(np.float64))
-    qs = rot.quat_slerp(q[i0], q[i1], np.broadcast_to(w[:, None], (n, NUM_JOINTS)))
-    return replace(motion, fps=fps, trans=trans, poses=rot.quat_to_axis_angle(qs), tokens=None, segments=None)
+    trans, poses = motion.sample_at(t)
+    return replace(motion, fps=fps, trans=trans, poses=poses, tokens=None, segments=None)
 
 
 @dataclass
@@ -583,14 +574,13 @@ def pair_with_music(motion: Motion, seed: int, *, genre: str | None = None,
     audio = audio_features(music.samples)[:frames * AUDIO_FRAMES_PER_MOTION_FRAME]
     if len(audio) < frames * AUDIO_FRAMES_PER_MOTION_FRAME:
         raise UDEError("audio features are shorter than the motion (internal error)")
-    orig_seconds = motion.num_frames / motion.fps
     tracked = music_beats(audio) / AUDIO_FPS
     info = {"genre": genre, "bpm": round(float(bpm), 3), "meter": meter, "offset": round(float(offset), 4),
             "key": music.key, "music_seed": music.seed, "scale": round(w.scale, 4), "warp": how,
             "anchored_beats": int(len(w.src_anchors)), "motion_beats": int(len(beats))}
     return Pair(
         motion=warped, music=music, audio=np.ascontiguousarray(audio, np.float32),
-        bas_before=motion_bas(motion, music.beats, seconds=min(orig_seconds, music.seconds)),
+        bas_before=motion_bas(motion, music.beats),
         bas_uniform=uniform, bas_after=motion_bas(warped, music.beats),
         bas_after_tracked=motion_bas(warped, tracked),
         natural_bpm=float(nat), ratio=float(ratio), info=info)

@@ -83,7 +83,9 @@ class UDEPipeline:
         if path is None:
             raise UDEError("no model given and no built-in model found in assets/ "
                            f"(set --model or {MODEL_ENV}, or make one with `ude init`)")
-        return cls(load_bundle(path), text_weights=text_weights)
+        from .bundle import INFERENCE_MODULES
+
+        return cls(load_bundle(path, only=INFERENCE_MODULES), text_weights=text_weights)
 
     # --- front ends -------------------------------------------------------------------
     @property
@@ -154,8 +156,6 @@ class UDEPipeline:
         """The authors' sliding window, see the module docstring."""
         import torch
 
-        from .utt import sample_logits
-
         cfg, utt, mate = self.config, self.bundle.utt, self.bundle.mate
         per, win = cfg.audio_per_token, cfg.window_tokens
         audio = self._audio_features(seg)
@@ -180,8 +180,8 @@ class UDEPipeline:
             for s in range(first, slots):
                 ctx.check()
                 ctx.progress("sampling tokens", (s - p) / n)
-                logits = utt.logits_for_next(*encode(s - win + 1, win), tokens[:, -(win - 1):], z=z)
-                tokens = torch.cat([tokens, sample_logits(logits, **kw)[:, None]], dim=1)
+                nxt = utt.sample_next(*encode(s - win + 1, win), tokens[:, -(win - 1):], z, **kw)
+                tokens = torch.cat([tokens, nxt[:, None]], dim=1)
         return tokens[:, p:]
 
     # --- decoding -----------------------------------------------------------------------
@@ -223,9 +223,11 @@ class UDEPipeline:
             dmd, diffusion = self.bundle.dmd, self.bundle.diffusion()
             shape = (tokens.shape[0], tokens.shape[1] * self.config.downsample, self.config.frame_dim)
             common = dict(generator=ctx.generator, cancel=ctx.cancel)
-            if o.steps >= diffusion.num_steps:
+            # no steps asked for: the model's own sampler; all steps asked for: full DDPM
+            steps = o.steps or self.config.dmd.sample_steps
+            if steps >= diffusion.num_steps or (o.steps is None and self.config.dmd.sampler == "ddpm"):
                 return diffusion.ddpm_sample(dmd.eps_fn(tokens), shape, **common)
-            return diffusion.ddim_sample(dmd.eps_fn(tokens), shape, steps=o.steps, **common)
+            return diffusion.ddim_sample(dmd.eps_fn(tokens), shape, steps=steps, **common)
 
     # --- the whole job ------------------------------------------------------------------
     def generate(self, segments: Sequence[Segment], options: Options | None = None,
