@@ -94,9 +94,9 @@ def test_failed_generate_leaves_no_partial_file(model, tmp_path, capsys):
 
 
 def test_npz_convert_resamples(tmp_path, capsys):
-    Motion(20, np.zeros((21, 3)), np.zeros((21, 24, 3))).save(tmp_path / "a.npz")
+    Motion(20, np.zeros((20, 3)), np.zeros((20, 24, 3))).save(tmp_path / "a.npz")  # 1 s
     code, _, _ = run(capsys, "convert", tmp_path / "a.npz", tmp_path / "b.npz", "--fps", 30)
-    assert code == 0 and Motion.load(tmp_path / "b.npz").num_frames == 31
+    assert code == 0 and Motion.load(tmp_path / "b.npz").num_frames == 30
 
 
 def test_console_script_runs_without_traceback(tmp_path):

@@ -569,7 +569,8 @@ def trim_glitches(motion: Motion, jump_speed: float = 3.0, limb_speed: float = 2
     if not len(at_ends):
         return motion, 0, 0
     n = motion.num_frames
-    edge = max(3, int(ends * n), int(motion.fps))  # the CMU T-poses last up to half a second
+    # the CMU calibration T-poses last up to half a second; short clips keep their middle
+    edge = max(3, int(ends * n), min(int(motion.fps / 2), n // 4))
     head = at_ends[at_ends < edge]
     tail = at_ends[at_ends >= n - 1 - edge]
     middle = np.setdiff1d(np.flatnonzero(bad), np.concatenate([head, tail]))
@@ -580,6 +581,8 @@ def trim_glitches(motion: Motion, jump_speed: float = 3.0, limb_speed: float = 2
         raise UDEError(f"{what} between frames {i} and {i + 1}")
     a = int(head.max()) + 1 if len(head) else 0
     b = int(tail.min()) + 1 if len(tail) else n
+    if b - a < 2:
+        raise UDEError(f"glitches all through the clip (frames 0-{a} and {b}-{n} would be cut)")
     return Motion(motion.fps, motion.trans[a:b], motion.poses[a:b]), a, n - b
 
 

@@ -39,6 +39,8 @@ class Motion:
             raise UDEError(f"motion has {len(self.trans)} translations but {len(self.poses)} poses")
         if not (np.isfinite(self.fps) and self.fps > 0):
             raise UDEError(f"motion fps must be positive, got {self.fps}")
+        if len(self.poses) == 0:
+            raise UDEError("motion has no frames")
 
     @property
     def num_frames(self) -> int:
