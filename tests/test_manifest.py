@@ -63,3 +63,15 @@ def test_assemble_refuses_to_replace_a_folder_that_is_not_a_build(tmp_path):
     with pytest.raises(SystemExit):
         build_extension.assemble(precious)
     assert (precious / "notes.txt").read_text() == "mine"
+
+
+def test_addon_installs_exactly_the_engines_requirements():
+    """The add-on's dependency installer and pyproject.toml list the same packages."""
+    import ast
+
+    tree = ast.parse((ROOT / "ude_blender" / "prefs.py").read_text())
+    lists = {t.targets[0].id: ast.literal_eval(t.value) for t in tree.body
+             if isinstance(t, ast.Assign) and getattr(t.targets[0], "id", "") in ("REQUIREMENTS", "OPTIONAL")}
+    addon = {req for _, req in lists["REQUIREMENTS"] + lists["OPTIONAL"]}
+    project = set(tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["dependencies"])
+    assert addon == project
