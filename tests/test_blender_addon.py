@@ -17,23 +17,7 @@ from ude_blender import apply as ap  # noqa: E402
 from ude_blender import blender_rig, keys, ops, retarget, timeline  # noqa: E402
 
 
-@pytest.fixture(scope="module")
-def addon():
-    bpy.ops.wm.read_factory_settings(use_empty=True)
-    ude_blender.register()
-    yield ude_blender
-    ude_blender.unregister()
-
-
-@pytest.fixture
-def fake(addon, monkeypatch):
-    bpy.ops.wm.read_factory_settings(use_empty=True)
-    wm = bpy.context.window_manager
-    wm.ude_status.error = wm.ude_status.info = ""
-    yield tb.use_fake_pipeline(monkeypatch)
-    ops.cancel()
-    if bpy.app.timers.is_registered(ops._drain):
-        bpy.app.timers.unregister(ops._drain)
+from test_blender_support import addon, fake  # noqa: E402,F401  (shared fixtures)
 
 
 def add_text(scene, prompt="a person waves", seconds=3.0):
@@ -286,14 +270,14 @@ def test_writing_10000_frames_of_24_bones_is_fast(fake):
     channels = retarget.channels(p, s)
     t1 = time.perf_counter()
     spent = []
-    for attempt in range(2):  # best of two: the test machine is shared
+    for attempt in range(2):  # best of two, in CPU time: the test machine is shared
         writer = keys.ActionWriter(arm, f"speed {attempt}")
-        t2 = time.perf_counter()
+        t2 = time.process_time()
         n = writer.write(channels, np.arange(1, 10_001))
-        spent.append(time.perf_counter() - t2)
+        spent.append(time.process_time() - t2)
     keys.assign(writer)
     print(f"\nretarget 10000 x 24: {t1 - t0:.3f} s; writing {n} keys ({len(channels)} F-curves): "
-          f"{min(spent):.3f} s")
+          f"{min(spent):.3f} CPU s")
     assert n == 10_000 * (24 * 4 + 3)
     assert min(spent) < 0.5
     bpy.context.scene.frame_set(9000)

@@ -19,19 +19,7 @@ import ude_blender  # noqa: E402
 from ude_blender import keys, sequencer  # noqa: E402
 
 
-@pytest.fixture(scope="module")
-def addon():
-    bpy.ops.wm.read_factory_settings(use_empty=True)
-    ude_blender.register()
-    yield
-    ude_blender.unregister()
-
-
-@pytest.fixture
-def fake(addon, monkeypatch):
-    bpy.ops.wm.read_factory_settings(use_empty=True)
-    bpy.context.window_manager.ude_status.error = ""
-    return tb.use_fake_pipeline(monkeypatch)
+from test_blender_support import addon, fake  # noqa: E402,F401  (shared fixtures)
 
 
 @pytest.fixture(scope="module")

@@ -23,6 +23,33 @@ from ude_core.skeleton import JOINT_NAMES, PARENTS, pelvis_height  # noqa: E402
 PARENTS_OR_SELF = [p if p >= 0 else 0 for p in PARENTS]
 
 
+@pytest.fixture(scope="module")
+def addon():
+    """The add-on registered on an empty factory scene (import it into a test module)."""
+    import ude_blender
+
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    ude_blender.register()
+    yield ude_blender
+    ude_blender.unregister()
+
+
+@pytest.fixture
+def fake(addon, monkeypatch):
+    """A fresh empty scene whose Generate runs the stand-in pipeline; no job left running after."""
+    from ude_blender import ops
+
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    wm = bpy.context.window_manager
+    wm.ude_status.error = wm.ude_status.info = ""
+    yield use_fake_pipeline(monkeypatch)
+    ops.cancel()
+    if ops.SESSION.stopping is not None:
+        ops.SESSION.stopping.thread.join(5)
+    if bpy.app.timers.is_registered(ops._drain):
+        bpy.app.timers.unregister(ops._drain)
+
+
 def segment_frames(seg) -> int:
     if seg.kind == "text":
         return max(4, int(round(seg.seconds * 20 / 4)) * 4)

@@ -243,3 +243,50 @@ def test_discriminator_scores_patches_and_losses():
     assert discriminator_loss(scores, scores).item() > 0 and generator_loss(scores).item() > 0
     with pytest.raises(UDEError):
         disc(torch.randn(1, 15, 12), glob[:1])
+
+
+# --- aligned audio (our addition) -------------------------------------------------------
+def test_audio_slots_average_each_tokens_frames():
+    from ude_core.utt import audio_slots
+
+    seq = torch.arange(2 * 25 * 3, dtype=torch.float32).view(2, 25, 3)
+    slots = audio_slots(seq, 12)
+    assert slots.shape == (2, 2, 3)
+    assert torch.allclose(slots[1, 1], seq[1, 12:24].mean(0))
+
+
+def aligned_utt():
+    torch.manual_seed(3)
+    utt = tiny_utt(aligned_audio=True).eval()
+    torch.nn.init.normal_(utt.slot_proj.weight, 0.0, 0.5)  # as after training: not zero
+    return utt
+
+
+def test_aligned_audio_starts_as_if_absent_and_then_reaches_its_own_position():
+    glob, seq, mask = condition(length=12)
+    tokens = torch.randint(0, K, (2, 10), generator=torch.Generator().manual_seed(1))
+    slots = torch.randn(2, 10, W, generator=torch.Generator().manual_seed(2))
+    torch.manual_seed(3)
+    fresh = tiny_utt(aligned_audio=True).eval()
+    assert torch.equal(fresh(glob, seq, mask, tokens, slots=slots), fresh(glob, seq, mask, tokens))
+    utt = aligned_utt()
+    base = utt(glob, seq, mask, tokens, slots=slots)
+    moved = slots.clone()
+    moved[:, 6] += 1.0  # the music of slot 6 changes the logits of slot 6 on, never earlier ones
+    out = utt(glob, seq, mask, tokens, slots=moved)
+    assert torch.allclose(out[:, :6], base[:, :6], atol=1e-6)
+    assert not torch.allclose(out[:, 6], base[:, 6], atol=1e-4)
+
+
+def test_aligned_audio_kv_cache_and_sliding_step_agree_with_recomputation():
+    glob, seq, mask = condition(length=12)
+    slots = torch.randn(2, 20, W, generator=torch.Generator().manual_seed(2))
+    prefix = torch.randint(0, K, (2, 3), generator=torch.Generator().manual_seed(4))
+    utt, z = aligned_utt(), torch.zeros(2, 8)
+    outs = [utt.sample(glob, seq, mask, 12, prefix=prefix, z=z, generator=torch.Generator().manual_seed(5),
+                       use_cache=cache, slots=slots) for cache in (True, False)]
+    assert torch.equal(outs[0], outs[1])
+    tokens = outs[0]
+    forced = utt(glob, seq, mask, tokens, z=z, slots=slots)
+    nxt = utt.logits_for_next(glob, seq, mask, tokens[:, :9], z=z, slots=slots)
+    assert torch.allclose(nxt, forced[:, 9], atol=1e-5)

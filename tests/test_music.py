@@ -123,3 +123,9 @@ def test_choose_tempo_stays_near_natural():
             bpm, ratio = M.choose_tempo(nat, rng)
             assert 70 <= bpm <= 180 and ratio in (0.5, 1.0, 2.0)
             assert 0.88 - 1e-9 <= bpm / (nat * ratio) <= 1.12 + 1e-9 or bpm in (70, 180)
+
+
+def test_a_wide_spread_puts_the_same_motion_at_many_tempos():
+    rng = np.random.default_rng(1)
+    factors = [bpm / (100 * ratio) for bpm, ratio in (M.choose_tempo(100, rng, jitter=0.3) for _ in range(200))]
+    assert 0.7 - 1e-9 <= min(factors) < 0.8 and 1.2 < max(factors) <= 1.3 + 1e-9

@@ -83,14 +83,34 @@ def test_audio_length_follows_the_range(pipe, song):
 
 def test_long_audio_slides_the_window(pipe, song, monkeypatch):
     calls = []
-    original = pipe.bundle.utt.logits_for_next
-    monkeypatch.setattr(pipe.bundle.utt, "logits_for_next",
-                        lambda *a, **k: calls.append(a[3].shape[1]) or original(*a, **k))
+    original = pipe.bundle.utt.logits_after  # one sliding step (logits_for_next when recomputing)
+    monkeypatch.setattr(pipe.bundle.utt, "logits_after",
+                        lambda *a, **k: calls.append(a[2].shape[1]) or original(*a, **k))
     (m,) = pipe.generate([Segment("audio", path=str(song))])
     tokens = int(10.5 * 60) // 12
     assert len(m.tokens) == tokens and m.num_frames == 4 * tokens
     # the first window predicts 40 tokens at once, then one step per token with 39 of context
     assert len(calls) == tokens - 40 and set(calls) == {39}
+
+
+def test_audio_hop_slides_several_tokens_per_window(pipe, song, monkeypatch):
+    (one,) = pipe.generate([Segment("audio", path=str(song))], Options(seed=4, audio_hop=1))
+    windows = []
+    original = pipe.bundle.mate.forward
+    monkeypatch.setattr(pipe.bundle.mate, "forward", lambda *a, **k: windows.append(a[0].shape) or original(*a, **k))
+    (hop,) = pipe.generate([Segment("audio", path=str(song))], Options(seed=4, audio_hop=8))
+    tokens = int(10.5 * 60) // 12
+    assert len(hop.tokens) == tokens and hop.num_frames == 4 * tokens
+    assert len(windows) == 1 + -(-(tokens - 40) // 8) and {w[1] for w in windows} == {480}
+    np.testing.assert_array_equal(hop.tokens[:40], one.tokens[:40])  # the first window is the same
+    pipe.recompute = True
+    try:
+        (again,) = pipe.generate([Segment("audio", path=str(song))], Options(seed=4, audio_hop=8))
+    finally:
+        pipe.recompute = False
+    np.testing.assert_array_equal(again.tokens, hop.tokens)
+    with pytest.raises(UDEError, match="audio_hop"):
+        Options(audio_hop=0).validate()
 
 
 def test_text_longer_than_the_block_slides(pipe):

@@ -312,3 +312,25 @@ def test_ddp_two_gloo_processes(data, config_file, tmp_path):
     utt = rows(out / "train" / "utt" / "log.csv")  # steps 1, 2, 4 draw text, step 3 music, all with adv
     assert utt[0]["ce_text"] and utt[2]["ce_audio"] and utt[2]["adv_g"] and utt[3]["adv_d"]
     assert set(load_bundle(out).modules) == {"vq", "mate", "utt", "dmd", "discriminator"}
+
+
+# --- fine-tuning ----------------------------------------------------------------------------
+def test_init_starts_a_fresh_stage_from_another_bundles_weights(trained, data, minilm, tmp_path):
+    from safetensors.torch import load_file
+
+    from ude_core.bundle import init_bundle
+
+    out, _ = trained
+    shutil.copytree(out, tmp_path / "ft", ignore=shutil.ignore_patterns("utt*", "mate*", "train"))
+    kw = dict(steps=1, warmup=1, lr=1e-12, audio_ratio=0.5, val_every=0, adv=False, text_encoder=minilm)
+    T.train(opts("utt", data, tmp_path / "ft", init=str(out), **kw))
+    before, after = load_file(str(out / "utt.safetensors")), load_file(str(tmp_path / "ft/utt.safetensors"))
+    assert before.keys() == after.keys()
+    for k in before:
+        torch.testing.assert_close(after[k], before[k], atol=1e-6, rtol=0)
+
+    other = tiny_config()
+    other = dataclasses.replace(other, utt=dataclasses.replace(other.utt, width=64))
+    init_bundle(tmp_path / "other", other, modules=("mate", "utt"))
+    with pytest.raises(UDEError, match="does not fit"):
+        T.train(opts("utt", data, tmp_path / "ft", init=str(tmp_path / "other"), fresh=True, **kw))

@@ -92,12 +92,29 @@ def prepare(obj, m: mp.Mapping, view_layer=None) -> retarget.Plan:
 
 
 def write_motion(obj, p: retarget.Plan, motion, frames: np.ndarray, times: np.ndarray, name: str,
-                 in_place: bool = False, properties=None) -> tuple[keys.ActionWriter, int]:
+                 in_place: bool = False, properties=None, plant: bool = False) -> tuple[keys.ActionWriter, int]:
+    """A new action with the motion on `obj`. plant: lock the feet on this rig's own
+    proportions too (needs root motion scaled to the rig, not in place). The motion's
+    contacts, when it has them, are keyed as ude_contact_* properties of the object."""
     trans, poses = motion.sample_at(times)
+    contacts = None
+    if motion.contacts is not None:
+        contacts = retarget.module_contacts().resample_contacts(motion.contacts, motion.fps, times)
+    if plant and not in_place and motion.contacts is not None and len(times) > 1:
+        fps = 1.0 / float(np.median(np.diff(times)))
+        poses, trans = retarget.plant_on_rig(p, poses, trans, fps, contacts)
     solution = retarget.solve(p, poses, trans, in_place=in_place)
     channels = retarget.channels(p, solution, properties)
     writer = keys.ActionWriter(obj, name)
-    return writer, writer.write(channels, frames)
+    n = writer.write(channels, frames)
+    if contacts is not None:
+        for ch in retarget.contact_channels(contacts):
+            if ch.prop not in obj.keys():
+                obj[ch.prop] = False
+                obj.id_properties_ui(ch.prop).update(description="UDE foot contact (1: planted); "
+                                                                 "keyed per frame, edit freely")
+        n += writer.write(retarget.contact_channels(contacts), frames, interpolation="CONSTANT")
+    return writer, n
 
 
 def _action_name(labels) -> str:
@@ -112,7 +129,7 @@ def apply(request: Request, motions, context=None) -> Result:
         raise UDEError(f"scene {request.scene!r} was deleted while generating")
     if not motions:
         raise UDEError("the engine returned no motion")
-    created_objects, created_actions = [], []
+    created_objects, created_actions, saved = [], [], None
     try:
         obj = find_object(request.target_uid, request.target_name)
         if obj is None:
@@ -124,6 +141,7 @@ def apply(request: Request, motions, context=None) -> Result:
             if obj.type != "ARMATURE":
                 raise UDEError(f"{obj.name!r} is no longer an armature")
             m = request.mapping or mp.detect(obj.data.bones.keys(), bundled_presets(), repr(obj.name))
+            saved = _animation_state(obj)
         view_layer = context.view_layer if context.scene == scene else scene.view_layers[0]
         p = prepare(obj, m, view_layer)
         if not request.scale_root:
@@ -138,7 +156,8 @@ def apply(request: Request, motions, context=None) -> Result:
             t0 = time.perf_counter()
             name = base if len(motions) == 1 else f"{base} v{i + 1}"
             writer, n = write_motion(obj, p, motion, place.frames(), place.times(fps), name,
-                                     request.in_place, m.properties)
+                                     request.in_place, m.properties,
+                                     plant=request.options.cleanup and request.scale_root)
             created_actions.append(writer.action)
             spent += time.perf_counter() - t0
             total_keys += n
@@ -159,8 +178,34 @@ def apply(request: Request, motions, context=None) -> Result:
         return Result(obj.name, [w.action.name for w in writers], place.first, place.last, total_keys,
                       spent, warnings, place, m, bool(created_objects))
     except BaseException:
+        if saved is not None:
+            _restore_animation(*saved)
         _remove(created_objects, created_actions)
         raise
+
+
+def _animation_state(obj):
+    """What putting actions in place changes on an existing object: its active action
+    (and slot) and its NLA tracks (stashing appends some)."""
+    ad = obj.animation_data
+    if ad is None:
+        return obj, False, None, None, 0
+    return obj, True, ad.action, ad.action_slot if keys.SLOTTED else None, len(ad.nla_tracks)
+
+
+def _restore_animation(obj, had_data, action, slot, tracks):
+    try:
+        if not had_data:
+            obj.animation_data_clear()
+            return
+        ad = obj.animation_data
+        while ad is not None and len(ad.nla_tracks) > tracks:
+            ad.nla_tracks.remove(ad.nla_tracks[len(ad.nla_tracks) - 1])
+        ad.action = action
+        if slot is not None:
+            ad.action_slot = slot
+    except (ReferenceError, RuntimeError, AttributeError):
+        pass  # the object went away too: nothing of it to put back
 
 
 def _remove(objects, actions):

@@ -240,8 +240,12 @@ def run_task(task: Task, pipe, smpl_model: str = "", progress=None) -> dict:
     from . import mapping as mp
     from . import sequencer
 
+    from .engine import errors
+
     check_task(task)
-    motions = pipe.generate(list(task.segments), task.options, progress=progress)
+    notes: list[str] = []
+    with errors.user_warnings(notes.append):
+        motions = pipe.generate(list(task.segments), task.options, progress=progress)
     scene, obj = _scene_for(task, smpl_model)
     if task.fps:
         _set_fps(scene, task.fps)
@@ -273,7 +277,7 @@ def run_task(task: Task, pipe, smpl_model: str = "", progress=None) -> dict:
     if task.blend:
         save_blend(task.blend)
     return {"object": result.object, "actions": result.actions, "frames": [result.first, result.last],
-            "warnings": result.warnings}
+            "warnings": notes + result.warnings}
 
 
 def _replace_from_temp(path: str, write) -> None:

@@ -85,7 +85,8 @@ def build_request(context) -> ap.Request:
         segments.append(seg)
         anchors.append(anchor)
         labels.append(label)
-    options = Options(seed=s.seed, samples=s.variations, decoder=s.decoder, steps=s.steps).validate()
+    options = Options(seed=s.seed, samples=s.variations, decoder=s.decoder, steps=s.steps,
+                      cleanup=s.cleanup).validate()
     p = prefs.get(context)
     target = s.target
     mapping = None
@@ -108,13 +109,24 @@ def build_request(context) -> ap.Request:
         frame_range=s.frame_range, body=s.body, smpl_model=(p.smpl_model if p else "") or "")
 
 
+class Generated(list):
+    """The engine's motions, with its warnings for the user (a prompt cut short)."""
+
+    def __init__(self, motions, warnings=()):
+        super().__init__(motions)
+        self.warnings = list(warnings)
+
+
 def make_work(request: ap.Request):
     segments, options, model_dir = list(request.segments), request.options, request.model_dir or None
 
     def work(progress, cancelled):
         progress("loading model", 0.0)
         pipe = engine.pipeline(model_dir)
-        return pipe.generate(segments, options, progress=progress, cancel=cancelled)
+        notes: list[str] = []
+        with engine.errors.user_warnings(notes.append):
+            motions = pipe.generate(segments, options, progress=progress, cancel=cancelled)
+        return Generated(motions, notes)
 
     return work
 
@@ -128,6 +140,7 @@ class Session:
     job: Job | None = None
     request: ap.Request | None = None
     stopping: Job | None = None  # a cancelled job whose thread has not ended yet
+    closed: bool = False  # the file was closed while generating: say so once it is loaded
 
     def busy(self) -> bool:
         return self.job is not None
@@ -167,6 +180,7 @@ def report(message: str, kind: str = "ERROR") -> None:
 
 def finish(request: ap.Request, motions, status) -> ap.Result:
     result = ap.apply(request, motions)
+    result.warnings[:0] = getattr(motions, "warnings", [])
     obj = bpy.data.objects.get(result.object)
     scene = bpy.data.scenes.get(request.scene)
     if obj is not None and result.mapping is not None and len(obj.ude_rig.bones) == 0:
@@ -203,6 +217,8 @@ def _drain():
                     with bpy.context.temp_override(**_window_override()):
                         result = finish(request, msg.result, status)
                         bpy.ops.ed.undo_push(message="UDE Generate")
+                    for w in result.warnings:
+                        report(w, "WARNING")
                     report(f"generated {result.last - result.first + 1} frames onto {result.object}", "INFO")
                 except UDEError as e:
                     status.error = one_line(e)
@@ -249,9 +265,21 @@ def cancel() -> bool:
     return True
 
 
+CLOSED_WHILE_GENERATING = "cancelled: the file was closed while generating"
+
+
 @persistent
 def _on_load_pre(*_args):
-    cancel()  # the request points into the file being closed
+    if cancel():  # the request points into the file being closed
+        SESSION.closed = True
+        print(f"UDE: {CLOSED_WHILE_GENERATING}")
+
+
+@persistent
+def _on_load_post(*_args):
+    if SESSION.closed:  # said in the new file's status, which loading has reset
+        SESSION.closed = False
+        _status().info = CLOSED_WHILE_GENERATING
 
 
 # --- operators -------------------------------------------------------------------------
@@ -506,6 +534,7 @@ def register():
     for cls in classes:
         bpy.utils.register_class(cls)
     bpy.app.handlers.load_pre.append(_on_load_pre)
+    bpy.app.handlers.load_post.append(_on_load_post)
 
 
 def unregister():
@@ -514,5 +543,7 @@ def unregister():
         bpy.app.timers.unregister(_drain)
     if _on_load_pre in bpy.app.handlers.load_pre:
         bpy.app.handlers.load_pre.remove(_on_load_pre)
+    if _on_load_post in bpy.app.handlers.load_post:
+        bpy.app.handlers.load_post.remove(_on_load_post)
     for cls in reversed(classes):
         bpy.utils.unregister_class(cls)

@@ -69,6 +69,9 @@ class UDE_PG_scene(bpy.types.PropertyGroup):
         ("SCENE", "Scene Start", "At the scene's start frame"),
         ("CURRENT", "Current Frame", "At the current frame")])
     in_place: BoolProperty(name="In Place", description="Keep the character over its spot (no travel)")
+    cleanup: BoolProperty(name="Plant Feet", default=True,
+                          description="Lock feet in place while they touch the floor (leg IK, grounding), "
+                                      "also on the target rig; contacts are keyed as ude_contact_* properties")
     scale_root: BoolProperty(name="Scale Root Motion", default=True,
                              description="Scale root motion to the rig's leg length, so feet do not slide")
     nla: BoolProperty(name="NLA Strip per Segment",

@@ -18,6 +18,11 @@ the parent of each bone, each bone's rotation mode). The recipe:
    only armature-space directions are compared.
 4. Root motion is SMPL's pelvis displacement from its rest height, in F, scaled by the
    ratio of leg lengths so the feet do not slide; optionally in place.
+5. Planted feet (`plant_on_rig`): the rig's own proportions differ from SMPL's, so scaled
+   root motion alone still lets its feet slide a little. Steps 1-3 make every mapped limb
+   point where SMPL's does, so the rig's joints are the forward kinematics of SMPL's
+   rotations over SMPL's tree with the rig's limb lengths (`rig_skeleton`); the engine's
+   foot locking and leg IK run on that skeleton before solving, with the motion's contacts.
 """
 
 from __future__ import annotations
@@ -118,6 +123,7 @@ class Plan:
     parents: tuple[int, ...] = ()  # whose pose each bone inherits (the hierarchy, or measured)
     skeleton: sk.Skeleton = field(default_factory=sk.Skeleton)
     warnings: list[str] = field(default_factory=list)
+    joint_heads: dict = field(default_factory=dict)  # SMPL joint -> rest head of its (geometry) bone
 
 
 def rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -258,7 +264,8 @@ def plan(rig: Rig, bones: dict[str, str], root: str | None = None,
         depth[b] = d
     order = sorted(needed, key=lambda b: (depth[b], b))
     hold = [b for b in order if b not in mapped.values() and b != root_bone]
-    return Plan(rig, mapped, frame, align, scale, root_bone, order, hold, tuple(parents), skeleton, warnings)
+    return Plan(rig, mapped, frame, align, scale, root_bone, order, hold, tuple(parents), skeleton, warnings,
+                joint_heads=heads)
 
 
 @dataclass
@@ -305,6 +312,67 @@ def solve(p: Plan, poses: np.ndarray, trans: np.ndarray, in_place: bool = False)
             delta[:, [0, 2]] = 0.0
         location = delta @ F.T @ R[p.root]  # (R^T F d) per row: armature delta into the bone's rest axes
     return Solution(basis, location, posed)
+
+
+def rig_skeleton(p: Plan) -> sk.Skeleton:
+    """SMPL's joint tree with the rig's proportions, in SMPL axes and SMPL metres (rig units
+    divided by the plan's scale); joints the rig does not map keep SMPL's offsets. Its
+    pelvis height puts the rig's lowest resting foot joint on y = 0."""
+    heads, F = p.joint_heads, p.frame
+    off = np.array(p.skeleton.offsets, dtype=np.float64)
+    for c in range(1, len(sk.PARENTS)):
+        j = sk.PARENTS[c]
+        if c in heads and j in heads and j in p.align:
+            off[c] = F.T @ p.align[j] @ (heads[c] - heads[j]) / p.scale
+    rest = sk.Skeleton(offsets=off).rest_positions()
+    off[0] = (0.0, -rest[list(sk.FOOT_JOINTS), 1].min(), 0.0)
+    return sk.Skeleton(offsets=off)
+
+
+def plant_on_rig(p: Plan, poses: np.ndarray, trans: np.ndarray, fps: float,
+                 contacts: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Poses and pelvis positions (SMPL's, ready for `solve`) whose feet stay planted on
+    this rig: the engine's foot locking on `rig_skeleton(p)`. contacts: (T, 4) per frame
+    (ude_core.contacts), or None to detect them on the rig."""
+    from .engine import module
+
+    cleanup = module("cleanup")
+    rig_sk = rig_skeleton(p)
+    shift = np.array([0.0, sk.pelvis_height(rig_sk) - sk.pelvis_height(p.skeleton), 0.0])
+    poses, trans_rig, _ = cleanup.plant_feet(poses, np.asarray(trans, dtype=np.float64) + shift, fps,
+                                             rig_sk, contacts)
+    return poses, trans_rig - shift
+
+
+@dataclass
+class ObjectChannel:
+    """An F-curve of a custom property on the armature object itself (not a bone)."""
+
+    prop: str
+    values: np.ndarray
+    index: int = 0
+    bone: str = "UDE Contacts"  # the F-curve group
+
+    @property
+    def data_path(self) -> str:
+        return f'["{escape(self.prop)}"]'
+
+
+CONTACT_PREFIX = "ude_contact_"
+
+
+def module_contacts():
+    """The engine's contacts module (pure numpy)."""
+    from .engine import module
+
+    return module("contacts")
+
+
+def contact_channels(contacts: np.ndarray) -> list[ObjectChannel]:
+    """One 0/1 channel per contact column, named ude_contact_left_heel etc."""
+    names = module_contacts().CONTACT_NAMES
+    c = np.asarray(contacts, dtype=bool)
+    return [ObjectChannel(CONTACT_PREFIX + n, c[:, k].astype(np.float32)) for k, n in enumerate(names)]
 
 
 # --- Blender channels --------------------------------------------------------------------

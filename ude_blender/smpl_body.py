@@ -16,6 +16,12 @@ import numpy as np
 from .engine import UDEError
 from .retarget import Y_UP_TO_Z_UP
 
+# The SMPL model pickles hold numpy arrays and one scipy sparse matrix (J_regressor); they
+# are read with an unpickler that builds nothing else, so a file cannot run code.
+_SPARSE = {("scipy.sparse._csc", "csc_matrix"), ("scipy.sparse.csc", "csc_matrix"),
+           ("copyreg", "_reconstructor"), ("builtins", "object")}
+MAX_MODEL_BYTES = 1 << 30
+
 _FILE_NAMES = ("SMPL_NEUTRAL.pkl", "smpl/SMPL_NEUTRAL.pkl", "basicModel_neutral_lbs_10_207_0_v1.0.0.pkl",
                "SMPL_NEUTRAL.npz", "smpl/SMPL_NEUTRAL.npz")
 
@@ -42,6 +48,44 @@ def find_model_file(path: str | Path) -> Path:
     raise UDEError(f"{path}: no such SMPL model file or folder")
 
 
+def read_model_file(file: Path) -> dict:
+    """The arrays of an SMPL model file (.pkl or .npz), without running any code in it."""
+    import io
+    import pickle
+
+    from .engine import module
+
+    if file.stat().st_size > MAX_MODEL_BYTES:
+        raise UDEError(f"{file}: larger than {MAX_MODEL_BYTES >> 20} MB; not an SMPL model file")
+    if file.suffix == ".npz":
+        try:
+            with np.load(file, allow_pickle=False) as z:
+                return {k: z[k] for k in z.files}
+        except ValueError as e:  # object arrays need pickle
+            raise UDEError(f"{file}: holds pickled objects, which are not loaded ({e}); save it with "
+                           "plain arrays") from None
+        except (OSError, EOFError) as e:
+            raise UDEError(f"{file}: not a readable .npz file ({e})") from None
+    restricted = module("public_datasets").RestrictedUnpickler
+
+    class Unpickler(restricted):
+        def find_class(self, mod, name):
+            if (mod, name) in _SPARSE:
+                return pickle.Unpickler.find_class(self, mod, name)
+            return super().find_class(mod, name)
+
+    try:
+        data = Unpickler(io.BytesIO(file.read_bytes()), encoding="latin1").load()
+    except pickle.UnpicklingError as e:
+        raise UDEError(f"{file}: refused ({e}); files that need chumpy must be converted first "
+                       "(smplx's tools/clean_ch.py)") from None
+    except Exception as e:  # noqa: BLE001 - a truncated or foreign file is the user's input
+        raise UDEError(f"{file}: not a readable SMPL model pickle ({type(e).__name__}: {e})") from None
+    if not isinstance(data, dict):
+        raise UDEError(f"{file}: not an SMPL model (it holds a {type(data).__name__})")
+    return data
+
+
 def load(path: str | Path) -> SMPLBody:
     file = find_model_file(path)
     from .engine import keep_triton_out
@@ -53,12 +97,9 @@ def load(path: str | Path) -> SMPLBody:
     except ImportError:
         raise UDEError("the skinned SMPL body needs the smplx package (install the dependencies "
                        "from the add-on's preferences)") from None
+    data = read_model_file(file)
     try:
-        if file.suffix == ".npz":
-            with np.load(file, allow_pickle=True) as z:
-                model = smplx.SMPL(model_path=str(file), data_struct=Struct(**dict(z)))
-        else:
-            model = smplx.SMPL(model_path=str(file))
+        model = smplx.SMPL(model_path=str(file), data_struct=Struct(**data))
     except Exception as e:  # noqa: BLE001 - a broken or chumpy-era file is the user's input
         raise UDEError(f"{file}: cannot read the SMPL model ({type(e).__name__}: {e}); files that "
                        "need chumpy must be converted first (smplx's tools/clean_ch.py)") from None

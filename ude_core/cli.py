@@ -139,11 +139,16 @@ def add_generate_arguments(g) -> None:
     g.add_argument("--seed", type=int, help="random seed (default 0; overrides a job file's)")
     g.add_argument("--samples", type=int, help="number of different motions (default 1)")
     g.add_argument("--decoder", choices=("vq", "dmd"), help="vq: fast (default); dmd: diffusion, diverse")
+    g.add_argument("--audio-hop", type=int, metavar="TOKENS",
+                   help="tokens the music window slides per step (default: the model's; 1 = the "
+                        "paper's token-by-token window, slowest)")
     g.add_argument("--steps", type=int,
                    help="diffusion steps for --decoder dmd (default: the model's; 1000 = full DDPM)")
     g.add_argument("--temperature", type=float)
     g.add_argument("--top-k", type=int)
     g.add_argument("--top-p", type=float)
+    g.add_argument("--no-cleanup", dest="cleanup", action="store_false", default=None,
+                   help="keep the decoded motion as it is: no foot locking, leg IK or grounding")
     g.add_argument("--model", help="model bundle folder (default: the model shipped in assets/)")
     g.add_argument("--text-weights", help="CLIP ViT-B/32 weights, for a model trained with CLIP")
 
@@ -153,7 +158,8 @@ def options_from_args(a, base=None):
     from .job import Options
 
     given = {"seed": a.seed, "samples": a.samples, "decoder": a.decoder, "steps": a.steps,
-             "temperature": a.temperature, "top_k": a.top_k, "top_p": a.top_p}
+             "temperature": a.temperature, "top_k": a.top_k, "top_p": a.top_p,
+             "cleanup": getattr(a, "cleanup", None), "audio_hop": getattr(a, "audio_hop", None)}
     return replace(base or Options(), **{k: v for k, v in given.items() if v is not None}).validate()
 
 
@@ -204,6 +210,8 @@ def cmd_generate(a) -> int:
             raise UDEError(f"{job.out}: output must be .npz or .bvh")
         for seg in job.segments:
             seg.validate()
+            if seg.kind == "audio" and not Path(seg.path).exists():  # before any job runs
+                raise UDEError(f"audio file not found: {seg.path}")
     pipe = UDEPipeline.load(a.model, text_weights=a.text_weights)
     with _progress_bar() as progress:
         for job in jobs:
@@ -281,20 +289,27 @@ def build_parser() -> argparse.ArgumentParser:
     add_data_parser(sub)
     add_train_parser(sub)
     add_eval_parser(sub)
+    from .bench import add_bench_parser
+
+    add_bench_parser(sub)
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
+    from .errors import user_warnings
+
     parser = build_parser()
     a = parser.parse_args(argv)
-    try:
-        return a.func(a)
-    except UDEError as e:
-        print(f"ude: error: {e}", file=sys.stderr)
-        return EXIT_USER_ERROR
-    except KeyboardInterrupt:
-        print("ude: interrupted", file=sys.stderr)
-        return 130
+    # the user's warnings (a prompt cut short) are one line, like errors
+    with user_warnings(lambda line: print(f"ude: warning: {line}", file=sys.stderr)):
+        try:
+            return a.func(a)
+        except UDEError as e:
+            print(f"ude: error: {e}", file=sys.stderr)
+            return EXIT_USER_ERROR
+        except KeyboardInterrupt:
+            print("ude: interrupted", file=sys.stderr)
+            return 130
 
 
 if __name__ == "__main__":

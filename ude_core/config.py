@@ -67,6 +67,9 @@ class UTTConfig:
     noise_dim: int = 64        # z of the noise-injection branch
     noise_scale: float = 0.1   # z ~ U(-scale, scale), as in the authors' demo
     dropout: float = 0.1
+    # Not in the paper: add the music under each token to that token's input (utt.audio_slots),
+    # so the model need not learn from positions alone which audio frames belong to a slot.
+    aligned_audio: bool = False
     # conditional PatchGAN discriminator, trained together with MATE + UTT
     adv_weight: float = 0.1
     disc_width: int = 256
@@ -99,6 +102,7 @@ class UDEConfig:
     fps: int = 20
     downsample: int = 4        # frames per motion token
     window_frames: int = 160   # training window, 8 s
+    audio_hop: int = 1         # tokens the music window slides per MATE encoding; 1 = the authors' window
     audio_dim: int = 438
     audio_fps: int = 60
     vq: VQConfig = field(default_factory=VQConfig)
@@ -153,6 +157,7 @@ class UDEConfig:
              f"mate.max_len {self.mate.max_len} cannot hold an audio window of {self.audio_window} frames")
         need(self.utt.max_cond_len >= self.mate.max_len, "utt.max_cond_len must be at least mate.max_len")
         need(self.utt.block_size >= self.window_tokens, "utt.block_size must hold a window of tokens")
+        need(1 <= self.audio_hop <= self.window_tokens, "audio_hop must be between 1 and a window of tokens")
         need(self.dmd.schedule in ("linear", "cosine"), f"unknown diffusion schedule {self.dmd.schedule!r}")
         need(self.dmd.sampler in ("ddpm", "ddim"), f"unknown sampler {self.dmd.sampler!r}")
         need(0 < self.dmd.sample_steps <= self.dmd.num_steps, "dmd.sample_steps must be in 1..num_steps")
@@ -208,7 +213,8 @@ def paper_config(text_dim: int = 512, text_encoder: str = "clip-vit-b32") -> UDE
 
 def default_config(frame_dim: int = 147, text_dim: int = 384, text_encoder: str = "minilm-l6-v2") -> UDEConfig:
     """The shipped CPU-sized model (see the module docstring for the sizing)."""
-    return UDEConfig(name="default", frame_dim=frame_dim, text_dim=text_dim, text_encoder=text_encoder)
+    return UDEConfig(name="default", frame_dim=frame_dim, text_dim=text_dim, text_encoder=text_encoder,
+                     utt=UTTConfig(aligned_audio=True))
 
 
 def config_by_name(name: str) -> UDEConfig:

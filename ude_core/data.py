@@ -703,8 +703,9 @@ class BuildConfig:
     seed: int = 0
     workers: int = 2
     music: bool = True
-    music_tempos: int = 3  # pairings per dance clip (and per mirror)
-    music_rhythmic: int = 240  # rhythmic clips (walks, runs) paired once each, at most
+    music_tempos: int = 8  # pairings per dance clip (and per mirror)
+    music_rhythmic: int = 700  # rhythmic clips (walks, runs) paired once each, at most
+    music_spread: float = 0.3  # tempo up to +-30 % off the motion's own (music.pair_with_music)
     frame_repr: str = "rot6d"
 
 
@@ -722,9 +723,9 @@ def _pool_map(fn, items, workers):
 def _pair_worker(args):
     from .music import pair_with_music
 
-    name, motion, seed = args
+    name, motion, seed, spread = args
     try:
-        return name, pair_with_music(motion, seed), None
+        return name, pair_with_music(motion, seed, spread=spread), None
     except UDEError as e:
         return name, None, _one_line(str(e))
     except Exception as e:
@@ -861,8 +862,8 @@ def _build(cfg, out, specs, notes, t_start, log):
         picks = sorted(rng.permutation(len(rhythmic))[:cfg.music_rhythmic])
         jobs += [(rhythmic[i][0], rhythmic[i][1], 0, rhythmic[i][3]) for i in picks]
         log(f"pairing {len(jobs)} motions with synthetic music ...")
-        args = [(f"{n}_music{v}", m, (cfg.seed * 1_000_003 + zlib.crc32(f"{n}/{v}".encode())) % 2 ** 31)
-                for n, m, v, _ in jobs]
+        args = [(f"{n}_music{v}", m, (cfg.seed * 1_000_003 + zlib.crc32(f"{n}/{v}".encode())) % 2 ** 31,
+                 cfg.music_spread) for n, m, v, _ in jobs]
         audio_offset = 0
         stats = {"before": [], "uniform": [], "after": [], "tracked": []}
         by_kind = {"dance": [], "rhythmic": []}
@@ -1091,9 +1092,11 @@ def add_data_parser(subparsers) -> None:
     b.add_argument("--limit", type=int, help="convert only this many BVH files (a seeded choice), for quick runs")
     b.add_argument("--seed", type=int, default=0)
     b.add_argument("--workers", type=int, default=2, help="processes (default 2)")
-    b.add_argument("--music-tempos", type=int, default=3, help="music pairings per dance clip (default 3)")
-    b.add_argument("--music-rhythmic", type=int, default=240,
-                   help="walk/run clips paired with music once each, at most (default 240)")
+    b.add_argument("--music-tempos", type=int, default=8, help="music pairings per dance clip (default 8)")
+    b.add_argument("--music-rhythmic", type=int, default=700,
+                   help="walk/run clips paired with music once each, at most (default 700)")
+    b.add_argument("--music-spread", type=float, default=0.3,
+                   help="how far a paired tempo may lie from the motion's own, as a fraction (default 0.3)")
     b.add_argument("--no-music", action="store_true", help="skip the music pairing")
     b.set_defaults(func=cmd_data_build)
 
@@ -1101,10 +1104,12 @@ def add_data_parser(subparsers) -> None:
 def cmd_data_build(a) -> int:
     if a.workers < 1:
         raise UDEError("--workers must be at least 1")
+    if not 0 <= a.music_spread < 0.9:
+        raise UDEError(f"--music-spread must be in 0..0.9, got {a.music_spread}")
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     cfg = BuildConfig(Path(a.source), out, Path(a.scratch) if a.scratch else None, a.limit, a.seed,
-                      a.workers, not a.no_music, a.music_tempos, a.music_rhythmic)
+                      a.workers, not a.no_music, a.music_tempos, a.music_rhythmic, a.music_spread)
 
     def log(msg):
         print(msg, flush=True)

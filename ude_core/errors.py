@@ -10,12 +10,18 @@ from __future__ import annotations
 import contextlib
 import os
 import tempfile
+import warnings
 from pathlib import Path
-from typing import Iterator
+from typing import Callable, Iterator
 
 
 class UDEError(Exception):
     """A problem with the user's input, reported as one line."""
+
+
+class UDEWarning(UserWarning):
+    """Something the user should know that does not stop the run (a prompt cut to the
+    encoder's limit): the CLI prints it as one line, the add-on reports it."""
 
 
 @contextlib.contextmanager
@@ -36,6 +42,24 @@ def atomic_output(path: str | os.PathLike) -> Iterator[Path]:
         os.replace(tmp_path, path)
     finally:
         tmp_path.unlink(missing_ok=True)
+
+
+@contextlib.contextmanager
+def user_warnings(handle: Callable[[str], None]) -> Iterator[None]:
+    """Hand every UDEWarning raised inside to `handle` as one line; other warnings go on
+    as usual. The warning hooks are the process's: restored on the way out."""
+    with warnings.catch_warnings():
+        shown = warnings.showwarning
+
+        def show(message, category, *args, **kw):
+            if issubclass(category, UDEWarning):
+                handle(" ".join(str(message).split()))
+            else:
+                shown(message, category, *args, **kw)
+
+        warnings.showwarning = show
+        warnings.simplefilter("always", UDEWarning)
+        yield
 
 
 class Cancelled(UDEError):

@@ -15,7 +15,9 @@ clips"). The same numbers are computed for four sets of motion:
 Text clips get Top-1/Top-5 retrieval (own text among itself + 60 random distinct test texts,
 fixed seed, same candidates for every method, cosine similarity of the contrastive evaluator),
 FID_k/FID_m against the ground-truth text clips, Div_k/Div_m and APE/AVE. Music clips get
-the Beat Align Score, FID/Div against the ground-truth music clips and APE/AVE. See
+the Beat Align Score, FID/Div against the ground-truth music clips and APE/AVE. Both get
+the foot figures (skate, skate_share, penetration, float) for the model and the ground
+truth; `--no-cleanup` evaluates the model without its foot clean-up. See
 `ude_core.metrics` for the definitions and the JSON's "protocol" block for the rates used.
 
 The evaluator (`ude_core.evaluator`) is read from --evaluator, by default `evaluator/`
@@ -42,8 +44,9 @@ FORMAT, FORMAT_VERSION = "ude-eval", 1
 METHODS = ("model", "ground_truth", "nearest_neighbour", "wrong_music")
 ERROR_KEYS = ("ape", "ape_root", "ave", "ave_root", "avar", "avar_root")
 DIST_KEYS = ("fid_k", "fid_m", "div_k", "div_m")
-TEXT_KEYS = ("n", "top1", "top5") + DIST_KEYS + ERROR_KEYS
-MUSIC_KEYS = ("n", "bas") + DIST_KEYS + ERROR_KEYS
+FOOT_KEYS = ("skate", "skate_share", "penetration", "float")
+TEXT_KEYS = ("n", "top1", "top5") + DIST_KEYS + ERROR_KEYS + FOOT_KEYS
+MUSIC_KEYS = ("n", "bas") + DIST_KEYS + ERROR_KEYS + FOOT_KEYS
 RETRIEVAL_CANDIDATES = 61
 FPS = 20
 MUSIC_PREFIX = "dataset-music:"
@@ -63,6 +66,8 @@ class EvalOptions:
     text_weights: str | None = None  # CLIP weights, for a model trained with CLIP
     evaluator_steps: int = 2000  # when the evaluator is trained on demand
     device: str = "cpu"  # for training the evaluator on demand
+    cleanup: bool = True  # the pipeline's foot clean-up (ude_core.cleanup)
+    audio_hop: int | None = None  # the music window's hop in tokens; None: the model's
 
 
 class _DatasetMusicPipeline(UDEPipeline):
@@ -192,7 +197,9 @@ def evaluate(opts: EvalOptions, text_encoder=None) -> dict:
     beats = [_music_beats(ds, c) for c in music]
 
     # the model, then the baselines -------------------------------------------------------
-    gen_text, gen_music = _generate(pipe, ds, text, music, opts)
+    gen_text, gen_music, feet = _generate(pipe, ds, text, music, opts)
+    feet["ground_truth"] = {"text": [metrics.foot_metrics(dataset_joints(ds, c), FPS) for c in text],
+                            "music": [metrics.foot_metrics(dataset_joints(ds, c), FPS) for c in music]}
 
     # nearest neighbour by text ---------------------------------------------------------
     nn_text, nn_music_idx, nn_music = _nearest_neighbours(ds, text, music, text_encoder, notes)
@@ -224,6 +231,9 @@ def evaluate(opts: EvalOptions, text_encoder=None) -> dict:
             "text": _section(TEXT_KEYS, t_sets[name] if text else None, gt_text, real_text, sims.get(name)),
             "music": _section(MUSIC_KEYS, motions if music else None, gt, real_music, beats=b),
         }
+        for modality, rows in feet.get(name, {}).items():
+            if rows and results[name][modality]["n"]:
+                results[name][modality].update({k: float(np.mean([r[k] for r in rows])) for k in FOOT_KEYS})
 
     return {
         "format": FORMAT, "format_version": FORMAT_VERSION,
@@ -251,6 +261,12 @@ def evaluate(opts: EvalOptions, text_encoder=None) -> dict:
                       "(m/s) error, *_root: pelvis only; avar: TEMOS average variance error (m^2)",
             "generation": "one sample per clip, seed = options.seed + clip index, text clips from "
                           "their first text with the clip's length, music clips from their music",
+            "feet": "world joints, floor y = 0 (metrics.foot_metrics); skate: mean horizontal speed "
+                    "(m/s) of heel/toe joints between consecutive contact frames, skate_share: share "
+                    f"faster than {metrics.SKATE_SPEED} m/s; penetration: mean depth (m) of the feet's "
+                    "lowest point under the floor; float: its mean height (m) while a foot is in "
+                    "contact; the model's contacts are its own, others' detected; not for "
+                    "nearest_neighbour",
         },
         "evaluator": ev_info,
         "results": results,
@@ -263,14 +279,16 @@ def _generate(pipe, ds, text, music, opts: EvalOptions) -> tuple[list, list]:
     """One motion per clip, of the clip's length: from its first text or from its music."""
     from .job import Options, Segment
 
-    options = dict(decoder=opts.decoder, steps=opts.steps)
+    options = dict(decoder=opts.decoder, steps=opts.steps, cleanup=opts.cleanup, audio_hop=opts.audio_hop)
     gen_text, gen_music = [], []
+    feet = {"text": [], "music": []}
     for i, c in enumerate(text):
         if (i + 1) % 25 == 0 or i + 1 == len(text):
             _say(f"model: text clip {i + 1}/{len(text)}")
         seg = Segment("text", prompt=c.texts[0], seconds=c.length / FPS)
         (m,) = pipe.generate([seg], Options(seed=opts.seed + i, **options))
         gen_text.append(_motion_joints(m))
+        feet["text"].append(_feet(m))
     for i, c in enumerate(music):
         _say(f"model: music clip {i + 1}/{len(music)}")
         key = MUSIC_PREFIX + c.name
@@ -278,7 +296,17 @@ def _generate(pipe, ds, text, music, opts: EvalOptions) -> tuple[list, list]:
         (m,) = pipe.generate([Segment("audio", path=key)], Options(seed=opts.seed + 100003 + i, **options))
         del pipe.music[key]
         gen_music.append(_motion_joints(m))
-    return gen_text, gen_music
+        feet["music"].append(_feet(m))
+    return gen_text, gen_music, {"model": feet}
+
+
+def _feet(motion) -> dict:
+    """Foot metrics of a generated motion, on its world joints and its own contacts."""
+    contacts = motion.contacts
+    if abs(motion.fps - FPS) > 1e-6:
+        motion = motion.resample(FPS)
+        contacts = motion.contacts
+    return metrics.foot_metrics(motion.joints(), FPS, contacts)
 
 
 def _retrieval(evaluator, text, motion_sets: dict, opts: EvalOptions, notes: list) -> tuple[dict, dict]:
@@ -403,6 +431,14 @@ def markdown_table(result: dict) -> str:
             if sec["n"]:
                 lines.append(f"| {_LABELS[m]} | " + " | ".join(_fmt(sec[k], f) for _, k, f in cols) + " |")
         lines.append("")
+    feet = [(f"{_LABELS[m]}, {modality}", r[m][modality]) for m in METHODS for modality in ("text", "music")
+            if r[m][modality]["n"] and r[m][modality].get("skate") is not None]
+    if feet:
+        lines += ["**Feet** (contact joints, floor y = 0)", "",
+                  "| Motion | Skate cm/s | Sliding % | Penetration mm | Float mm |", "|---|---:|---:|---:|---:|"]
+        lines += [f"| {label} | {100 * sec['skate']:.2f} | {100 * sec['skate_share']:.1f} | "
+                  f"{1000 * sec['penetration']:.2f} | {1000 * sec['float']:.2f} |" for label, sec in feet]
+        lines.append("")
     lines.append("APE/AVE in metres and m/s; FID and diversity on kinetic (k) and geometric (m) "
                  "features at 20 fps; BAS at 60 fps (sigma 3 frames).")
     return "\n".join(lines) + "\n"
@@ -419,6 +455,7 @@ def cmd_eval(a) -> int:
         raise UDEError("--out is for `ude eval train-evaluator`; the results go to --json")
     opts = EvalOptions(data=a.data, model=a.model, evaluator=a.evaluator, split=a.split, seed=a.seed,
                        decoder=a.decoder, steps=a.steps, limit=a.limit, text_weights=a.text_weights,
+                       cleanup=a.cleanup, audio_hop=a.audio_hop,
                        evaluator_steps=a.evaluator_steps, device=a.device)
     if not Path(a.json).parent.is_dir():
         raise UDEError(f"{a.json}: folder {Path(a.json).parent} does not exist")
@@ -477,6 +514,10 @@ def add_eval_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--decoder", choices=("vq", "dmd"), default="vq")
     p.add_argument("--steps", type=int, default=20, help="diffusion steps for --decoder dmd")
     p.add_argument("--limit", type=int, help="at most this many clips per modality")
+    p.add_argument("--audio-hop", type=int, metavar="TOKENS",
+                   help="tokens the music window slides per step (default: the model's)")
+    p.add_argument("--no-cleanup", dest="cleanup", action="store_false",
+                   help="evaluate the decoded motion without the foot clean-up")
     p.add_argument("--text-weights", help="CLIP ViT-B/32 weights, for a model trained with CLIP")
     p.add_argument("--out", help="train-evaluator: the evaluator folder to write")
     p.add_argument("--evaluator-steps", type=int, default=2000, help="evaluator training steps")

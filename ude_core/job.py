@@ -64,7 +64,7 @@ def check_seconds(seconds, what: str = "seconds") -> float:
     if seconds is None or isinstance(seconds, bool) or not isinstance(seconds, (int, float)):
         raise UDEError(f"{what} must be a number, got {seconds!r}")
     if not math.isfinite(seconds) or seconds <= 0:
-        raise UDEError(f"{what} must be positive, got {seconds}")
+        raise UDEError(f"{what} must be positive and finite, got {seconds}")
     if seconds > MAX_SECONDS:
         raise UDEError(f"{what} = {seconds} is more than the limit of {MAX_SECONDS:g}")
     return float(seconds)
@@ -81,6 +81,8 @@ class Options:
     temperature: float = 1.0
     top_k: int | None = None
     top_p: float | None = None
+    cleanup: bool = True  # plant the feet (ude_core.cleanup): foot locking, leg IK, grounding
+    audio_hop: int | None = None  # tokens the music window slides per step; None: the model's
 
     def validate(self) -> "Options":
         if self.decoder not in ("vq", "dmd"):
@@ -97,6 +99,10 @@ class Options:
             raise UDEError(f"top_k must be at least 1, got {self.top_k}")
         if self.top_p is not None and not 0 < self.top_p <= 1:
             raise UDEError(f"top_p must be in (0, 1], got {self.top_p}")
+        if self.audio_hop is not None and not 1 <= self.audio_hop <= 40:
+            raise UDEError(f"audio_hop must be between 1 and 40 tokens, got {self.audio_hop}")
+        if not isinstance(self.cleanup, bool):
+            raise UDEError(f"cleanup must be true or false, got {self.cleanup!r}")
         return self
 
 
@@ -126,6 +132,8 @@ def _segment(raw, where: str, base: Path) -> Segment:
     unknown = set(raw) - _SEGMENT_KEYS
     if unknown:
         raise UDEError(f"{where}: unknown key(s) {', '.join(sorted(unknown))}")
+    if "kind" not in raw:
+        raise UDEError(f"{where}: needs a kind ('text' or 'audio')")
     kw = {}
     for key, value in raw.items():
         kind = str if key in ("kind", "prompt", "path") else float
@@ -139,9 +147,12 @@ def _segment(raw, where: str, base: Path) -> Segment:
 def _options(raw: dict, defaults: Options, where: str) -> Options:
     kw = {}
     for key in _OPTION_KEYS & set(raw):
-        kind = {"decoder": str, "temperature": float, "top_p": float}.get(key, int)
+        kind = {"decoder": str, "temperature": float, "top_p": float, "cleanup": bool}.get(key, int)
         kw[key] = _typed(raw[key], kind, f"{where}.{key}")
-    return replace(defaults, **kw).validate()
+    try:
+        return replace(defaults, **kw).validate()
+    except UDEError as e:
+        raise UDEError(f"{where}: {e}") from None
 
 
 def parse_job_text(text: str, base: Path, name: str = "job") -> list[Job]:

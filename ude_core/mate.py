@@ -55,6 +55,7 @@ class MATE(nn.Module):
         h = proj(features) + self.modality_token[k]
         h = torch.cat([self.agg_token[k].expand(b, 1, -1), h], dim=1) + self.pos[: 1 + length]
         keep = torch.cat([mask.new_ones(b, 1), mask], dim=1)  # the aggregation token is always valid
-        h = self.encoder(self.drop(h), src_key_padding_mask=~keep)
+        # Nothing padded (audio, one prompt): no mask, which the fused encoder layer runs 2x faster.
+        h = self.encoder(self.drop(h), src_key_padding_mask=None if bool(keep.all()) else ~keep)
         h = self.ln(h)
         return h[:, 0], h[:, 1:], mask

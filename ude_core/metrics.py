@@ -20,6 +20,11 @@
   m/s) for all joints and the root; also TEMOS's average variance error.
 - `retrieval_candidates` / `retrieval_accuracy`: the 61-text protocol; Top-k from
   similarities whose column 0 is the true text.
+- `foot_metrics`: foot skate (mean horizontal speed of a contact joint while in contact,
+  and the share of contact frames sliding faster than 2 cm/s), floor penetration (how far
+  the lowest point of the feet is under y = 0) and float (how far above it while a foot
+  is in contact), on world joints (not canonical ones: they need the floor). Contacts are
+  `ude_core.contacts.detect_contacts` on the motion, measured from where its feet stand.
 
 `canonical_joints` is applied to every motion first: the first frame faces +Z and the
 first frame's root is subtracted, so ground truth and generated motion share one frame.
@@ -348,3 +353,39 @@ def retrieval_candidates(true_index, excluded, pool_size: int, count: int, rng) 
     for i, o in enumerate(others):
         out[i, 1:] = rng.choice(o, size=k, replace=False)
     return out
+
+
+# --- feet ----------------------------------------------------------------------------------
+
+SKATE_SPEED = 0.02  # m/s: a planted foot moving faster than this slides
+
+
+def foot_metrics(joints, fps: float, contacts=None) -> dict[str, float]:
+    """Foot contact quality of world joints (T, 24, 3), floor at y = 0.
+
+    skate: mean horizontal speed (m/s) of heel and toe joints between consecutive frames
+    both in contact; skate_share: share of those steps faster than SKATE_SPEED; penetration: mean
+    depth (m) of the feet's lowest point under the floor over all frames; float: mean
+    height (m) of that point above the floor over frames with a contact; contact_share:
+    share of (frame, joint) pairs in contact. Contacts are detected (relative to the
+    clip's own floor, so a floating clip still has them) unless given.
+    """
+    from .contacts import CONTACT_JOINTS, detect_contacts, estimate_floor, ground_level
+
+    j = _check_joints(joints)
+    c = detect_contacts(j, fps, floor=estimate_floor(j)) if contacts is None else np.asarray(contacts, bool)
+    if c.shape != (len(j), 4):
+        raise UDEError(f"contacts must have shape ({len(j)}, 4), got {c.shape}")
+    feet = j[:, CONTACT_JOINTS]
+    # speed between consecutive frames that are both in contact
+    speed = np.linalg.norm(np.diff(feet[..., [0, 2]], axis=0), axis=-1) * fps
+    both = c[1:] & c[:-1]
+    ground = ground_level(j)
+    any_contact = c.any(axis=1)
+    return {
+        "skate": float(speed[both].mean()) if both.any() else 0.0,
+        "skate_share": float((speed[both] > SKATE_SPEED).mean()) if both.any() else 0.0,
+        "penetration": float(np.maximum(-ground, 0.0).mean()),
+        "float": float(np.maximum(ground[any_contact], 0.0).mean()) if any_contact.any() else 0.0,
+        "contact_share": float(c.mean()),
+    }

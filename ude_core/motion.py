@@ -30,6 +30,7 @@ class Motion:
     tokens: np.ndarray | None = None  # (N,) motion codebook indices
     segments: np.ndarray | None = None  # (S, 3) start frame, end frame, kind
     texts: list[str] = field(default_factory=list)
+    contacts: np.ndarray | None = None  # (T, 4) booleans, ude_core.contacts.CONTACT_NAMES
 
     def __post_init__(self):
         self.fps = float(self.fps)
@@ -41,6 +42,11 @@ class Motion:
             raise UDEError(f"motion fps must be positive, got {self.fps}")
         if len(self.poses) == 0:
             raise UDEError("motion has no frames")
+        if self.contacts is not None:
+            self.contacts = np.asarray(self.contacts, dtype=bool)
+            if self.contacts.shape != (len(self.poses), 4):
+                raise UDEError(f"motion contacts must have shape ({len(self.poses)}, 4), "
+                               f"got {self.contacts.shape}")
 
     @property
     def num_frames(self) -> int:
@@ -91,7 +97,13 @@ class Motion:
         if self.segments is not None:
             scale = [fps / self.fps, fps / self.fps, 1]
             segments = np.minimum(np.round(self.segments * scale), [n, n, 1]).astype(np.int64)
-        return replace(self, fps=fps, trans=trans, poses=poses, segments=segments, tokens=None)
+        contacts = None
+        if self.contacts is not None:
+            from .contacts import resample_contacts
+
+            contacts = resample_contacts(self.contacts, self.fps, np.arange(n) / fps)
+        return replace(self, fps=fps, trans=trans, poses=poses, segments=segments, tokens=None,
+                       contacts=contacts)
 
     def canonicalize(self, floor: bool = True) -> "Motion":
         """First frame faces +Z with its pelvis over the origin; with `floor`, the lowest
@@ -112,7 +124,10 @@ class Motion:
         """Swap left and right: reflect through the body's sagittal (YZ) plane."""
         poses = self.poses[:, MIRROR] * np.array([1, -1, -1], dtype=np.float32)
         trans = self.trans * np.array([-1, 1, 1], dtype=np.float32)
-        return replace(self, trans=trans, poses=poses, tokens=None,
+        from .contacts import CONTACT_MIRROR
+
+        contacts = None if self.contacts is None else self.contacts[:, CONTACT_MIRROR]
+        return replace(self, trans=trans, poses=poses, tokens=None, contacts=contacts,
                        texts=[swap_left_right(t) for t in self.texts])
 
     # --- files --------------------------------------------------------------------------
@@ -125,6 +140,8 @@ class Motion:
             data["segments"] = np.asarray(self.segments, dtype=np.int64).reshape(-1, 3)
         if self.texts:
             data["texts"] = np.array(self.texts, dtype=str)
+        if self.contacts is not None:
+            data["contacts"] = np.asarray(self.contacts, dtype=bool)
         with atomic_output(path) as tmp:
             with open(tmp, "wb") as f:
                 np.savez_compressed(f, **data)
@@ -142,7 +159,8 @@ class Motion:
                 m = cls(float(z["fps"]), z["trans"], z["poses"],
                         tokens=z["tokens"] if "tokens" in z.files else None,
                         segments=z["segments"] if "segments" in z.files else None,
-                        texts=[str(t) for t in z["texts"]] if "texts" in z.files else [])
+                        texts=[str(t) for t in z["texts"]] if "texts" in z.files else [],
+                        contacts=z["contacts"] if "contacts" in z.files else None)
         except (zipfile.BadZipFile, ValueError, OSError, EOFError) as e:
             raise UDEError(f"{path}: not a readable .npz motion file ({e})") from None
         if m.num_frames > MAX_FRAMES:

@@ -422,7 +422,12 @@ def time_warp(motion: Motion, src_times, dst_times, fps: float | None = None,
     else:
         t = np.interp(tau, dst, src)
     trans, poses = motion.sample_at(t)
-    return replace(motion, fps=fps, trans=trans, poses=poses, tokens=None, segments=None)
+    contacts = None
+    if motion.contacts is not None:
+        from .contacts import resample_contacts
+
+        contacts = resample_contacts(motion.contacts, motion.fps, t)
+    return replace(motion, fps=fps, trans=trans, poses=poses, tokens=None, segments=None, contacts=contacts)
 
 
 @dataclass
@@ -542,8 +547,12 @@ def choose_tempo(natural_bpm: float, rng: np.random.Generator, jitter: float = 0
 
 
 def pair_with_music(motion: Motion, seed: int, *, genre: str | None = None,
-                    bpm: float | None = None, ratio: float | None = None) -> Pair:
-    """Warp a 20 fps motion onto seeded synthetic music and compute its audio features."""
+                    bpm: float | None = None, ratio: float | None = None, spread: float = 0.12) -> Pair:
+    """Warp a 20 fps motion onto seeded synthetic music and compute its audio features.
+
+    spread: how far (as a fraction) the chosen tempo may lie from the motion's own. A
+    wide spread makes the same steps appear at many tempos, so that only the music can
+    tell a model how fast to move."""
     from .audio import AUDIO_FRAMES_PER_MOTION_FRAME, HOP_LENGTH, audio_features, music_beats
     from .audio import AUDIO_FPS
 
@@ -555,7 +564,7 @@ def pair_with_music(motion: Motion, seed: int, *, genre: str | None = None,
     if nat is None:
         raise UDEError(f"motion has only {len(beats)} kinematic beats; at least 3 are needed")
     if bpm is None:
-        bpm, ratio = choose_tempo(nat, rng)
+        bpm, ratio = choose_tempo(nat, rng, jitter=spread)
     elif ratio is None:
         ratio = min((0.5, 1.0, 2.0), key=lambda r: abs(np.log(bpm / (nat * r))))
     if genre is None:

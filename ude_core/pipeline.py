@@ -11,6 +11,9 @@ predicts its first tokens at once, then the window slides one token (12 audio fr
 at a time and each step predicts one more token from the latest window. Token slot s
 always sees the audio of slots s-39..s; the slots a prefix occupies before the music
 starts hear silence (the mean audio feature), so tokens and music stay aligned.
+With `audio_hop` h > 1 (the model's config, or Options) the window slides h tokens at
+a time and predicts h tokens from each: h times fewer MATE encodings, the cost that
+dominates music, at the price of slots that see up to h-1 fewer tokens of music ahead.
 """
 
 from __future__ import annotations
@@ -70,6 +73,10 @@ class UDEPipeline:
             raise UDEError(f"model frame size {self.config.frame_dim} matches no known frame layout")
         self._text_encoder = text_encoder
         self._text_weights = text_weights
+        # True: recompute as the authors' release does (no KV-cache, every audio window
+        # encoded on its own); the same tokens, slower. For `ude bench` and the tests.
+        self.recompute = False
+        self._last_features = (None, None)  # (file key, features): generating again reuses them
         for m in bundle.modules.values():
             m.eval()
 
@@ -120,7 +127,16 @@ class UDEPipeline:
 
         from .audio import features_from_file
 
-        raw = features_from_file(seg.path, seg.start, seg.end)
+        try:  # the same range of the same, unchanged file: its features are already known
+            st = os.stat(seg.path)
+            key = (os.path.realpath(seg.path), st.st_mtime_ns, st.st_size, seg.start, seg.end)
+        except OSError:
+            key = None
+        if key is not None and self._last_features[0] == key:
+            raw = self._last_features[1]
+        else:
+            raw = features_from_file(seg.path, seg.start, seg.end, refuse_silence=True)
+            self._last_features = (key, raw)
         mean = self._stat("audio_mean", raw.shape[1])
         std = self._stat("audio_std", raw.shape[1])
         return (torch.from_numpy(np.ascontiguousarray(raw)).float() - mean) / std
@@ -146,7 +162,8 @@ class UDEPipeline:
             ctx.progress("sampling tokens", done / n)
             step = min(n - done, block - tail.shape[1])
             with torch.inference_mode():
-                out = utt.sample(glob, seq, mask, step, prefix=tail, z=z, **self._sample_kw(ctx))
+                out = utt.sample(glob, seq, mask, step, prefix=tail, z=z, use_cache=not self.recompute,
+                                 **self._sample_kw(ctx))
             new.append(out[:, tail.shape[1]:])
             done += step
             tail = out[:, -context:]
@@ -155,6 +172,8 @@ class UDEPipeline:
     def _audio_tokens(self, seg: Segment, prefix, ctx: _Context, batch: int):
         """The authors' sliding window, see the module docstring."""
         import torch
+
+        from .utt import audio_slots, sample_logits
 
         cfg, utt, mate = self.config, self.bundle.utt, self.bundle.mate
         per, win = cfg.audio_per_token, cfg.window_tokens
@@ -170,18 +189,58 @@ class UDEPipeline:
         kw = self._sample_kw(ctx)
 
         def encode(first_slot: int, count: int):
+            """The window's condition, and the sampling keywords with its music per slot."""
             window = audio[first_slot * per:(first_slot + count) * per][None]
             glob, seq, mask = mate(window, None, "audio")
-            return glob.expand(batch, -1), seq.expand(batch, -1, -1), mask.expand(batch, -1)
+            cond = glob.expand(batch, -1), seq.expand(batch, -1, -1), mask.expand(batch, -1)
+            return cond, dict(kw, slots=audio_slots(cond[1], per))
 
         with torch.inference_mode():
             first = min(win, slots)
-            tokens = utt.sample(*encode(0, first), first - p, prefix=prefix, z=z, **kw)
-            for s in range(first, slots):
-                ctx.check()
-                ctx.progress("sampling tokens", (s - p) / n)
-                nxt = utt.sample_next(*encode(s - win + 1, win), tokens[:, -(win - 1):], z, **kw)
-                tokens = torch.cat([tokens, nxt[:, None]], dim=1)
+            cond, skw = encode(0, first)
+            tokens = utt.sample(*cond, first - p, prefix=prefix, z=z, use_cache=not self.recompute, **skw)
+            hop = ctx.options.audio_hop or cfg.audio_hop
+            if hop > 1:
+                # Slide `hop` tokens per encoding: each window samples its last `hop` slots
+                # after the tokens already inside it, the way the first window samples all.
+                for s in range(first, slots, hop):
+                    ctx.check()
+                    ctx.progress("sampling tokens", (s - p) / n)
+                    h = min(hop, slots - s)
+                    cond, skw = encode(s + h - win, win)
+                    out = utt.sample(*cond, h, prefix=tokens[:, -(win - h):], z=z,
+                                     use_cache=not self.recompute, **skw)
+                    tokens = torch.cat([tokens, out[:, win - h:]], dim=1)
+                return tokens[:, p:]
+            if self.recompute:
+                for s in range(first, slots):
+                    ctx.check()
+                    ctx.progress("sampling tokens", (s - p) / n)
+                    cond, skw = encode(s - win + 1, win)
+                    nxt = utt.sample_next(*cond, tokens[:, -(win - 1):], z, **skw)
+                    tokens = torch.cat([tokens, nxt[:, None]], dim=1)
+                return tokens[:, p:]
+            # The same steps, fast: a window's condition does not depend on the tokens, so
+            # MATE and the UTT's condition keys run for a batch of windows at once and each
+            # step recomputes only its 40 motion positions. Batches stay ~64 MB (10 minutes
+            # of music need no more memory than 30 s).
+            d = utt.cfg.width
+            chunk = max(1, (64 << 20) // (4 * 2 * len(utt.blocks) * batch * (1 + win * per) * d))
+            for c0 in range(first, slots, chunk):
+                starts = range(c0, min(slots, c0 + chunk))
+                windows = torch.stack([audio[(s - win + 1) * per:(s + 1) * per] for s in starts])
+                glob, seq, mask = mate(windows, None, "audio")
+                rep = lambda t: t.repeat_interleave(batch, dim=0)  # noqa: E731  window-major, then samples
+                caches, cond_mask = utt.condition_cache(rep(glob), rep(seq), rep(mask), z.repeat(len(starts), 1))
+                music = rep(audio_slots(seq, per))
+                for j, s in enumerate(starts):
+                    ctx.check()
+                    ctx.progress("sampling tokens", (s - p) / n)
+                    rows = slice(j * batch, (j + 1) * batch)
+                    logits = utt.logits_after([(k[rows], v[rows]) for k, v in caches], cond_mask[rows],
+                                              tokens[:, -(win - 1):], slots=music[rows])
+                    nxt = sample_logits(logits, kw["temperature"], kw["top_k"], kw["top_p"], kw["generator"])
+                    tokens = torch.cat([tokens, nxt[:, None]], dim=1)
         return tokens[:, p:]
 
     # --- decoding -----------------------------------------------------------------------
@@ -264,6 +323,10 @@ class UDEPipeline:
         for j in range(b):
             m = feats.decode(frames[j], self.frame_repr, fps=self.config.fps)
             m.tokens, m.segments, m.texts = tokens[j].numpy(), seg_frames, texts
+            if options.cleanup:
+                from .cleanup import clean_motion
+
+                m = clean_motion(m)
             motions.append(m)
         return motions
 

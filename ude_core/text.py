@@ -19,15 +19,17 @@ import unicodedata
 import warnings
 from pathlib import Path
 
-from .errors import UDEError
+from .errors import UDEError, UDEWarning
 
 MINILM_ID = "minilm-l6-v2"
 CLIP_ID = "clip-vit-b32"
 KNOWN_ENCODERS = (MINILM_ID, CLIP_ID)
 ENCODER_DIMS = {MINILM_ID: 384, CLIP_ID: 512}
+# Far beyond 77 tokens; cutting here first keeps tokenizing a pasted novel cheap.
+MAX_PROMPT_CHARS = 4000
 
 
-class PromptTruncatedWarning(UserWarning):
+class PromptTruncatedWarning(UDEWarning):
     """A prompt was longer than the encoder's token limit and was cut."""
 
 
@@ -78,10 +80,15 @@ def clean_prompts(texts) -> list[str]:
     for i, text in enumerate(texts):
         if not isinstance(text, str):
             raise UDEError(f"text prompt {i + 1} is a {type(text).__name__}, not text")
+        if len(text) > MAX_PROMPT_CHARS:
+            warnings.warn(f"prompt '{text[:40]}...' has {len(text)} characters; only the first "
+                          f"{MAX_PROMPT_CHARS} are read", PromptTruncatedWarning, stacklevel=2)
+            text = text[:MAX_PROMPT_CHARS]
         # NFC so that visually equal prompts tokenize the same; control characters
-        # (stray newlines, tabs from copy-paste) become plain spaces.
+        # (stray newlines, tabs from copy-paste, NUL) become plain spaces, and so do lone
+        # surrogates (undecodable bytes in argv), which the tokenizers cannot take.
+        text = "".join(" " if unicodedata.category(c) in ("Cc", "Cs") else c for c in text)
         text = unicodedata.normalize("NFC", text)
-        text = "".join(" " if unicodedata.category(c) == "Cc" else c for c in text)
         text = " ".join(text.split())
         if not text:
             raise UDEError("text prompt is empty" if len(texts) == 1

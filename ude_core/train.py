@@ -113,6 +113,7 @@ class TrainOptions:
     progress: bool = True
     text_encoder: object = None      # a loaded TextEncoder to reuse (Python callers, tests)
     stop_after: int | None = None    # stop cleanly after this many steps of this run, like time_limit
+    init: str | None = None          # fine-tuning: a fresh stage starts from this bundle's weights
 
 
 # --- small helpers ------------------------------------------------------------------------
@@ -634,9 +635,11 @@ class _TextCache:
         return feats.to(device), mask.to(device)
 
 
-def _generator_module(mate, utt):
+def _generator_module(mate, utt, per_token: int):
     """MATE + UTT as one module, so DistributedDataParallel sees one forward per step."""
     import torch.nn as nn
+
+    from .utt import audio_slots
 
     class Generator(nn.Module):
         def __init__(self):
@@ -645,7 +648,8 @@ def _generator_module(mate, utt):
 
         def forward(self, features, mask, modality, tokens):
             glob, seq, seq_mask = self.mate(features, mask, modality)
-            return glob, self.utt(glob, seq, seq_mask, tokens)
+            slots = audio_slots(seq, per_token) if modality == "audio" else None
+            return glob, self.utt(glob, seq, seq_mask, tokens, slots=slots)
 
     return Generator()
 
@@ -702,7 +706,7 @@ class _UTTStage:
         self.mate = build_module("mate", cfg).to(dev).train()
         self.utt = build_module("utt", cfg).to(dev).train()
         self.disc = build_module("discriminator", cfg).to(dev).train()
-        self.gen_core = _generator_module(self.mate, self.utt)
+        self.gen_core = _generator_module(self.mate, self.utt, cfg.audio_per_token)
         # one modality per step: the other modality's input projection gets no gradient
         self.gen = run.dist.wrap(self.gen_core, find_unused=True)
         self.disc_ddp = run.dist.wrap(self.disc)
@@ -922,6 +926,31 @@ def _save_checkpoint(run, st, step: int, elapsed: float, finished: bool, extra: 
     run.dist.barrier()
 
 
+def _init_from(run, st, folder: str) -> None:
+    """Fine-tuning: the stage's modules start from the weights in another bundle. Tensors
+    that only this config has (e.g. aligned_audio's utt.slot_proj) keep their initial
+    values, a module the bundle lacks starts from scratch; anything else that differs is
+    refused, since it would be a different model."""
+    from .bundle import _read_safetensors
+
+    root = Path(folder)
+    if not (root / "config.json").is_file():
+        raise UDEError(f"--init {folder}: not a model bundle (config.json is missing)")
+    for name, m in st.modules.items():
+        file = root / f"{name}.safetensors"
+        if not file.is_file():
+            _say(run, f"note: --init bundle has no {name}; it starts from scratch")
+            continue
+        have, given = m.state_dict(), _read_safetensors(file)
+        bad = sorted(k for k in given if k not in have or given[k].shape != have[k].shape)
+        if bad:
+            raise UDEError(f"--init {file}: does not fit this config ({len(bad)} tensors differ, e.g. {bad[0]})")
+        m.load_state_dict(given, strict=False)
+        new = sorted(set(have) - set(given))
+        if new:
+            _say(run, f"note: {name} starts with {len(new)} new tensor(s) at their initial values ({new[0]}, ...)")
+
+
 def _load_checkpoint(run, st, extra: dict) -> tuple[int, float]:
     """Restore the stage from state.json; returns (step, elapsed seconds)."""
     import torch
@@ -1043,6 +1072,8 @@ def train(opts: TrainOptions) -> dict:
     extra = {"vq": vq_key} if vq_key else {}
     resume = (stage_dir / "state.json").is_file()
     step, elapsed0 = _load_checkpoint(run, st, extra) if resume else (0, 0.0)
+    if opts.init and not resume:
+        _init_from(run, st, opts.init)
     fresh_start = not resume
     log = _Log(stage_dir / "log.csv", opts.stage, step if resume else None, dist.main)
     _say(run, f"{'resuming at' if resume else 'starting'} step {step} of {opts.steps}: batch {opts.batch} "
@@ -1140,6 +1171,8 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--grad-clip", type=float, default=1.0)
     p.add_argument("--weight-decay", type=float, default=0.01)
     p.add_argument("--text-weights", help="CLIP ViT-B/32 weights, for a config with the CLIP text encoder")
+    p.add_argument("--init", metavar="BUNDLE",
+                   help="fine-tune: a fresh stage starts from this bundle's weights of its modules")
     p.add_argument("--quiet", dest="progress", action="store_false", help="no progress bar or messages")
 
 

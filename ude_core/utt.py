@@ -11,6 +11,12 @@ authors' demo). The condition is fully visible: its positions attend to each oth
 causal among themselves and the condition never sees them. The vocabulary is the
 codebook plus one start token; there is no end token, the caller chooses the length.
 
+With `aligned_audio` (our addition, off in the paper config) motion position i also gets
+a projection of the music under token slot i (`audio_slots`: MATE's audio sequence
+averaged over each slot's frames). Position i predicts the token of slot i, so the music
+it has to move to arrives where it is needed instead of being found by attention among
+480 frames, which an hour of paired music does not teach. The projection starts at zero.
+
 Sampling keeps a KV-cache: the condition and any given prefix are run once, then one
 token per step. The same masks drive the uncached path, which recomputes everything
 each step and draws the same tokens from the same generator.
@@ -47,6 +53,12 @@ class CausalSelfAttention(nn.Module):
         y = y.transpose(1, 2).reshape(b, s, d)
         return self.resid_drop(self.c_proj(y)), (k, v)
 
+    def kv(self, x):
+        """(k, v) alone, for positions whose outputs nobody reads."""
+        b, s, d = x.shape
+        _, k, v = self.c_attn(x).split(d, dim=2)  # the same product as forward, bit for bit
+        return tuple(t.view(b, s, self.heads, d // self.heads).transpose(1, 2) for t in (k, v))
+
 
 class MLP(nn.Module):
     def __init__(self, cfg: UTTConfig):
@@ -81,6 +93,13 @@ def attention_mask(cond_mask: torch.Tensor, num_motion: int) -> torch.Tensor:
     allowed[:c, :c] = True
     keys = torch.cat([cond_mask, cond_mask.new_ones(b, num_motion)], dim=1)
     return allowed[None, None] & keys[:, None, None, :]
+
+
+def audio_slots(seq: torch.Tensor, per_token: int) -> torch.Tensor:
+    """MATE's audio sequence (B, L, d) -> (B, L // per_token, d), each motion token's frames averaged."""
+    b, length, d = seq.shape
+    n = length // per_token
+    return seq[:, :n * per_token].reshape(b, n, per_token, d).mean(dim=2)
 
 
 def filter_logits(logits: torch.Tensor, top_k: int | None = None, top_p: float | None = None) -> torch.Tensor:
@@ -124,12 +143,15 @@ class UTT(nn.Module):
         self.blocks = nn.ModuleList(Block(cfg) for _ in range(cfg.layers))
         self.ln_f = nn.LayerNorm(d)
         self.head = nn.Linear(d, codebook_size, bias=False)
+        self.slot_proj = nn.Linear(cond_dim, d) if cfg.aligned_audio else None
         self.apply(self._init_weights)
         for name, p in self.named_parameters():
             if name.endswith("c_proj.weight"):  # GPT-2: residual projections scaled by depth
                 nn.init.normal_(p, 0.0, 0.02 / (2 * cfg.layers) ** 0.5)
         nn.init.normal_(self.cond_pos, 0.0, 0.02)
         nn.init.normal_(self.motion_pos, 0.0, 0.02)
+        if self.slot_proj is not None:  # a model starts (or is fine-tuned) as if it had none
+            nn.init.zeros_(self.slot_proj.weight)
 
     @staticmethod
     def _init_weights(m):
@@ -155,11 +177,16 @@ class UTT(nn.Module):
         mask = torch.cat([seq_mask.new_ones(b, 1), seq_mask.to(torch.bool)], dim=1)
         return h, mask
 
-    def _motion(self, ids, offset: int = 0):
+    def _motion(self, ids, offset: int = 0, slots=None):
+        """Embeddings of motion positions offset..offset+n; slots (B, S, cond_dim) or None."""
         n = ids.shape[1]
         if offset + n > self.cfg.block_size:
             raise UDEError(f"motion of {offset + n} tokens exceeds the UTT block size {self.cfg.block_size}")
-        return self.tok_emb(ids) + self.motion_pos[offset: offset + n]
+        h = self.tok_emb(ids) + self.motion_pos[offset: offset + n]
+        if slots is not None and self.slot_proj is not None:
+            s = self.slot_proj(slots[:, offset: offset + n])
+            h = torch.cat([h[:, :s.shape[1]] + s, h[:, s.shape[1]:]], dim=1)
+        return h
 
     def _check_tokens(self, tokens, what="tokens"):
         if tokens.dim() != 2:
@@ -178,9 +205,9 @@ class UTT(nn.Module):
             new.append(c)
         return self.ln_f(h), new
 
-    def _hidden(self, cond, cond_mask, ids):
+    def _hidden(self, cond, cond_mask, ids, slots=None):
         """Motion-position hidden states for [cond, ids] without a cache."""
-        h = torch.cat([cond, self._motion(ids)], dim=1)
+        h = torch.cat([cond, self._motion(ids, 0, slots)], dim=1)
         out, caches = self._run(h, attention_mask(cond_mask, ids.shape[1]))
         return out[:, cond.shape[1]:], caches
 
@@ -192,37 +219,59 @@ class UTT(nn.Module):
             else glob.new_zeros(glob.shape[0], self.cfg.noise_dim)
 
     # teacher forcing ---------------------------------------------------------------------
-    def forward(self, glob, seq, seq_mask, tokens, z=None):
+    def forward(self, glob, seq, seq_mask, tokens, z=None, slots=None):
         """Logits (B, N, K): logit i predicts token i from the start token and tokens < i.
-        z=None draws noise in training mode and uses z = 0 in eval mode."""
+        z=None draws noise in training mode and uses z = 0 in eval mode; slots: audio_slots
+        of a music condition (None for text)."""
         self._check_tokens(tokens)
         if tokens.shape[1] == 0:
             raise UDEError("teacher forcing needs at least one target token")
         cond, cond_mask = self.condition(glob, seq, seq_mask, self._default_z(glob, z))
         ids = torch.cat([self._start(tokens.shape[0], tokens.device), tokens[:, :-1]], dim=1)
-        h, _ = self._hidden(cond, cond_mask, ids)
+        h, _ = self._hidden(cond, cond_mask, ids, slots)
         return self.head(h)
 
-    def logits_for_next(self, glob, seq, seq_mask, tokens, z=None):
+    def logits_for_next(self, glob, seq, seq_mask, tokens, z=None, slots=None):
         """Logits (B, K) of the token after `tokens` (B, n), n >= 0, with a fresh condition.
         For the audio sliding window: each step has its own audio window and passes the
         most recent tokens that fall inside it (at most block_size - 1)."""
         self._check_tokens(tokens)
         cond, cond_mask = self.condition(glob, seq, seq_mask, self._default_z(glob, z))
         ids = torch.cat([self._start(tokens.shape[0], glob.device), tokens.to(glob.device)], dim=1)
-        h, _ = self._hidden(cond, cond_mask, ids)
+        h, _ = self._hidden(cond, cond_mask, ids, slots)
+        return self.head(h[:, -1])
+
+    def condition_cache(self, glob, seq, seq_mask, z):
+        """(per-block (k, v) of the condition, its mask (B, 1+L)). The condition never
+        attends to motion, so this serves whatever tokens follow: the audio window
+        computes it for many windows in one batch, ahead of their sampling steps."""
+        cond, cond_mask = self.condition(glob, seq, seq_mask, z)
+        h, keys, caches = self.drop(cond), cond_mask[:, None, None, :], []
+        for block in self.blocks[:-1]:
+            h, c = block(h, keys)
+            caches.append(c)
+        caches.append(self.blocks[-1].attn.kv(self.blocks[-1].ln_1(h)))  # last block: keys only
+        return caches, cond_mask
+
+    def logits_after(self, caches, cond_mask, tokens, slots=None):
+        """Logits (B, K) of the token after `tokens` (B, n) under a `condition_cache`:
+        what logits_for_next gives for the same condition, without recomputing it."""
+        self._check_tokens(tokens)
+        ids = torch.cat([self._start(tokens.shape[0], tokens.device), tokens], dim=1)
+        n = ids.shape[1]
+        h, _ = self._run(self._motion(ids, 0, slots), attention_mask(cond_mask, n)[:, :, -n:], caches)
         return self.head(h[:, -1])
 
     # sampling ----------------------------------------------------------------------------
     @torch.no_grad()
     def sample_next(self, glob, seq, seq_mask, tokens, z, temperature: float = 1.0, top_k: int | None = None,
-                    top_p: float | None = None, generator=None) -> torch.Tensor:
+                    top_p: float | None = None, generator=None, slots=None) -> torch.Tensor:
         """One sliding-window step: the next token (B,) after `tokens` under this window's
         condition. Pass the same z to every window of one take so its variation stays put."""
         was_training = self.training
         self.eval()
         try:
-            logits = self.logits_for_next(glob, seq, seq_mask, tokens, z=z)
+            logits = self.logits_for_next(glob, seq, seq_mask, tokens, z=z, slots=slots)
             return sample_logits(logits, temperature, top_k, top_p, generator)
         finally:
             self.train(was_training)
@@ -230,7 +279,7 @@ class UTT(nn.Module):
     @torch.no_grad()
     def sample(self, glob, seq, seq_mask, num_tokens: int, prefix=None, temperature: float = 1.0,
                top_k: int | None = None, top_p: float | None = None, generator=None, z=None,
-               use_cache: bool = True) -> torch.Tensor:
+               use_cache: bool = True, slots=None) -> torch.Tensor:
         """Tokens (B, P + num_tokens): the prefix (B, P), kept as given, then new tokens.
         z=None draws z ~ U(-noise_scale, noise_scale) from `generator` (the demo's recipe);
         pass zeros for the deterministic variant."""
@@ -257,10 +306,10 @@ class UTT(nn.Module):
             pick = lambda logits: sample_logits(logits, temperature, top_k, top_p, generator)  # noqa: E731
             if not use_cache:
                 for _ in range(num_tokens):
-                    h, _ = self._hidden(cond, cond_mask, ids)
+                    h, _ = self._hidden(cond, cond_mask, ids, slots)
                     ids = torch.cat([ids, pick(self.head(h[:, -1]))[:, None]], dim=1)
                 return ids[:, 1:]
-            h, caches = self._hidden(cond, cond_mask, ids)  # prefill condition + start + prefix
+            h, caches = self._hidden(cond, cond_mask, ids, slots)  # prefill condition + start + prefix
             out = [ids]
             for i in range(num_tokens):
                 nxt = pick(self.head(h[:, -1]))[:, None]
@@ -269,7 +318,7 @@ class UTT(nn.Module):
                     break
                 pos = ids.shape[1] + i  # motion position of the token just drawn
                 keys = torch.cat([cond_mask, cond_mask.new_ones(b, pos + 1)], dim=1)
-                h, caches = self._run(self._motion(nxt, pos), keys[:, None, None, :], caches)
+                h, caches = self._run(self._motion(nxt, pos, slots), keys[:, None, None, :], caches)
             return torch.cat(out, dim=1)[:, 1:]
         finally:
             self.train(was_training)
