@@ -898,6 +898,7 @@ def _build(cfg, out, specs, notes, t_start, log):
                 log(f"  paired {k + 1}/{len(args)} ({time.time() - t_start:.0f} s)")
         music_report = {
             "pairs": len(audio_rows),
+            "tempo_spread": cfg.music_spread,
             "seconds": round(sum(len(a) for a in audio_rows) / 60.0, 1),
             "bas_before_mean": _mean(stats["before"]), "bas_tempo_only_mean": _mean(stats["uniform"]),
             "bas_after_mean": _mean(stats["after"]), "bas_after_tracked_beats_mean": _mean(stats["tracked"]),
@@ -1052,8 +1053,9 @@ def model_card(r: dict) -> str:
                 "(CMU subject 5, Bandai dance) several times at different tempos, and a seeded choice of walks and "
                 "runs — were paired with music from the project's own numpy synthesizer (drums, bass, chords, "
                 "melody; four-on-the-floor, backbeat rock, half-time, waltz 3/4, swing; 70-180 BPM). The motion "
-                "is time-warped so its kinematic beats land on the music's known beats, at a tempo near the "
-                "motion's own (or half / double).",
+                "is time-warped so its kinematic beats land on the music's known beats, at a tempo up to "
+                f"{100 * m.get('tempo_spread', 0.12):.0f} % off the motion's own (or half / double it), so the "
+                "same steps come at many tempos.",
                 f"Beat Align Score (AIST++ definition, 60 fps) of the paired data: {m['bas_before_mean']} before "
                 f"warping, {m['bas_tempo_only_mean']} with the tempo matched only, {m['bas_after_mean']} after "
                 f"(against the beats librosa tracks in the audio: {m['bas_after_tracked_beats_mean']}); "

@@ -12,8 +12,10 @@ at a time and each step predicts one more token from the latest window. Token sl
 always sees the audio of slots s-39..s; the slots a prefix occupies before the music
 starts hear silence (the mean audio feature), so tokens and music stay aligned.
 With `audio_hop` h > 1 (the model's config, or Options) the window slides h tokens at
-a time and predicts h tokens from each: h times fewer MATE encodings, the cost that
-dominates music, at the price of slots that see up to h-1 fewer tokens of music ahead.
+a time and predicts h tokens from each, as the first window predicts all of its own: h
+times fewer MATE encodings, the cost that dominates music. The window then ends at the
+last of its h slots, so the earlier ones hear up to h-1 slots of music ahead of them and
+as much less of the music behind.
 """
 
 from __future__ import annotations
