@@ -30,14 +30,7 @@ def status():
     return bpy.context.window_manager.ude_status
 
 
-def drain(timeout=10.0):
-    """Stand in for the timer (timers never fire in background mode)."""
-    end = time.time() + timeout
-    while time.time() < end:
-        if ops._drain() is None:
-            return
-        time.sleep(0.02)
-    raise AssertionError("the job did not finish")
+drain = tb.drain
 
 
 def fcurve_frames(action):

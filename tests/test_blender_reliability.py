@@ -32,13 +32,7 @@ def add_text(scene, prompt="a person waves", seconds=1.0):
     return item
 
 
-def drain(timeout=10.0):
-    end = time.time() + timeout
-    while time.time() < end:
-        if ops._drain() is None:
-            return
-        time.sleep(0.02)
-    raise AssertionError("the job did not finish")
+drain = tb.drain
 
 
 def start_job():

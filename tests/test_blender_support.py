@@ -50,6 +50,20 @@ def fake(addon, monkeypatch):
         bpy.app.timers.unregister(ops._drain)
 
 
+def drain(timeout=10.0):
+    """Stand in for the add-on's timer (timers never fire in background mode)."""
+    import time
+
+    from ude_blender import ops
+
+    end = time.time() + timeout
+    while time.time() < end:
+        if ops._drain() is None:
+            return
+        time.sleep(0.02)
+    raise AssertionError("the job did not finish")
+
+
 def segment_frames(seg) -> int:
     if seg.kind == "text":
         return max(4, int(round(seg.seconds * 20 / 4)) * 4)
