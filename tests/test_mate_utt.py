@@ -133,7 +133,7 @@ def test_logits_for_next_matches_teacher_forcing():
     for i in range(7):
         assert torch.allclose(utt.logits_for_next(glob, seq, mask, tokens[:, :i]), full[:, i], atol=1e-5)
     # one sliding-window step, greedy, is the argmax of that logit
-    nxt = utt.sample_next(glob, seq, mask, tokens[:, :3], z=torch.zeros(2, 8), temperature=0.0)
+    nxt = utt.sample(glob, seq, mask, 1, prefix=tokens[:, :3], z=torch.zeros(2, 8), temperature=0.0)[:, -1]
     assert torch.equal(nxt, full[:, 3].argmax(-1))
 
 

@@ -83,7 +83,7 @@ def test_audio_length_follows_the_range(pipe, song):
 
 def test_long_audio_slides_the_window(pipe, song, monkeypatch):
     calls = []
-    original = pipe.bundle.utt.logits_after  # one sliding step (logits_for_next when recomputing)
+    original = pipe.bundle.utt.logits_after  # one sliding step of the fast path
     monkeypatch.setattr(pipe.bundle.utt, "logits_after",
                         lambda *a, **k: calls.append(a[2].shape[1]) or original(*a, **k))
     (m,) = pipe.generate([Segment("audio", path=str(song))])

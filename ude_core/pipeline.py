@@ -202,9 +202,10 @@ class UDEPipeline:
             cond, skw = encode(0, first)
             tokens = utt.sample(*cond, first - p, prefix=prefix, z=z, use_cache=not self.recompute, **skw)
             hop = ctx.options.audio_hop or cfg.audio_hop
-            if hop > 1:
+            if hop > 1 or self.recompute:
                 # Slide `hop` tokens per encoding: each window samples its last `hop` slots
                 # after the tokens already inside it, the way the first window samples all.
+                # Recomputing with hop 1 is the authors' window, step for step.
                 for s in range(first, slots, hop):
                     ctx.check()
                     ctx.progress("sampling tokens", (s - p) / n)
@@ -213,14 +214,6 @@ class UDEPipeline:
                     out = utt.sample(*cond, h, prefix=tokens[:, -(win - h):], z=z,
                                      use_cache=not self.recompute, **skw)
                     tokens = torch.cat([tokens, out[:, win - h:]], dim=1)
-                return tokens[:, p:]
-            if self.recompute:
-                for s in range(first, slots):
-                    ctx.check()
-                    ctx.progress("sampling tokens", (s - p) / n)
-                    cond, skw = encode(s - win + 1, win)
-                    nxt = utt.sample_next(*cond, tokens[:, -(win - 1):], z, **skw)
-                    tokens = torch.cat([tokens, nxt[:, None]], dim=1)
                 return tokens[:, p:]
             # The same steps, fast: a window's condition does not depend on the tokens, so
             # MATE and the UTT's condition keys run for a batch of windows at once and each

@@ -264,19 +264,6 @@ class UTT(nn.Module):
 
     # sampling ----------------------------------------------------------------------------
     @torch.no_grad()
-    def sample_next(self, glob, seq, seq_mask, tokens, z, temperature: float = 1.0, top_k: int | None = None,
-                    top_p: float | None = None, generator=None, slots=None) -> torch.Tensor:
-        """One sliding-window step: the next token (B,) after `tokens` under this window's
-        condition. Pass the same z to every window of one take so its variation stays put."""
-        was_training = self.training
-        self.eval()
-        try:
-            logits = self.logits_for_next(glob, seq, seq_mask, tokens, z=z, slots=slots)
-            return sample_logits(logits, temperature, top_k, top_p, generator)
-        finally:
-            self.train(was_training)
-
-    @torch.no_grad()
     def sample(self, glob, seq, seq_mask, num_tokens: int, prefix=None, temperature: float = 1.0,
                top_k: int | None = None, top_p: float | None = None, generator=None, z=None,
                use_cache: bool = True, slots=None) -> torch.Tensor:
