@@ -68,7 +68,7 @@ def test_chained_segments_carry_the_8_token_prefix(pipe, song, monkeypatch):
 
     monkeypatch.setattr(pipe.bundle.utt, "sample", spy)
     (m,) = pipe.generate([text(seconds=3.0), Segment("audio", path=str(song), start=0.5, end=4.5),
-                          text("someone walks backwards", seconds=2.0)], Options(seed=1))
+                          text("someone walks backwards", seconds=2.0)], Options(seed=1, beat_sync=False))
     assert m.segments.tolist() == [[0, 60, KIND_TEXT], [60, 140, KIND_AUDIO], [140, 180, KIND_TEXT]]
     assert seen[0].shape[1] == 0
     first, second = m.tokens[:15], m.tokens[15:35]
@@ -86,7 +86,7 @@ def test_long_audio_slides_the_window(pipe, song, monkeypatch):
     original = pipe.bundle.utt.logits_after  # one sliding step of the fast path
     monkeypatch.setattr(pipe.bundle.utt, "logits_after",
                         lambda *a, **k: calls.append(a[2].shape[1]) or original(*a, **k))
-    (m,) = pipe.generate([Segment("audio", path=str(song))])
+    (m,) = pipe.generate([Segment("audio", path=str(song))], Options(beat_sync=False))  # one token per slot
     tokens = int(10.5 * 60) // 12
     assert len(m.tokens) == tokens and m.num_frames == 4 * tokens
     # the first window predicts 40 tokens at once, then one step per token with 39 of context
@@ -94,18 +94,18 @@ def test_long_audio_slides_the_window(pipe, song, monkeypatch):
 
 
 def test_audio_hop_slides_several_tokens_per_window(pipe, song, monkeypatch):
-    (one,) = pipe.generate([Segment("audio", path=str(song))], Options(seed=4, audio_hop=1))
+    (one,) = pipe.generate([Segment("audio", path=str(song))], Options(seed=4, audio_hop=1, beat_sync=False))
     windows = []
     original = pipe.bundle.mate.forward
     monkeypatch.setattr(pipe.bundle.mate, "forward", lambda *a, **k: windows.append(a[0].shape) or original(*a, **k))
-    (hop,) = pipe.generate([Segment("audio", path=str(song))], Options(seed=4, audio_hop=8))
+    (hop,) = pipe.generate([Segment("audio", path=str(song))], Options(seed=4, audio_hop=8, beat_sync=False))
     tokens = int(10.5 * 60) // 12
     assert len(hop.tokens) == tokens and hop.num_frames == 4 * tokens
     assert len(windows) == 1 + -(-(tokens - 40) // 8) and {w[1] for w in windows} == {480}
     np.testing.assert_array_equal(hop.tokens[:40], one.tokens[:40])  # the first window is the same
     pipe.recompute = True
     try:
-        (again,) = pipe.generate([Segment("audio", path=str(song))], Options(seed=4, audio_hop=8))
+        (again,) = pipe.generate([Segment("audio", path=str(song))], Options(seed=4, audio_hop=8, beat_sync=False))
     finally:
         pipe.recompute = False
     np.testing.assert_array_equal(again.tokens, hop.tokens)

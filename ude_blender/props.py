@@ -72,6 +72,9 @@ class UDE_PG_scene(bpy.types.PropertyGroup):
     cleanup: BoolProperty(name="Plant Feet", default=True,
                           description="Lock feet in place while they touch the floor (leg IK, grounding), "
                                       "also on the target rig; contacts are keyed as ude_contact_* properties")
+    beat_sync: BoolProperty(name="Beat Sync", default=True,
+                            description="Music: the motion takes the music's tempo and its kinematic beats "
+                                        "land on the music's beats")
     scale_root: BoolProperty(name="Scale Root Motion", default=True,
                              description="Scale root motion to the rig's leg length, so feet do not slide")
     nla: BoolProperty(name="NLA Strip per Segment",

@@ -127,6 +127,7 @@ class UDE_PT_output(bpy.types.Panel):
         col.prop(s, "in_place")
         col.prop(s, "scale_root")
         col.prop(s, "cleanup")
+        col.prop(s, "beat_sync")
         scene = context.scene
         n = len(sequencer.sound_strips(getattr(context, "sequencer_scene", None) or scene))
         col.label(text=f"{sequencer.fps_of(scene):g} fps, {n} sound strip(s)")

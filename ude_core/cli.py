@@ -149,6 +149,8 @@ def add_generate_arguments(g) -> None:
     g.add_argument("--top-p", type=float)
     g.add_argument("--no-cleanup", dest="cleanup", action="store_false", default=None,
                    help="keep the decoded motion as it is: no foot locking, leg IK or grounding")
+    g.add_argument("--no-beat-sync", dest="beat_sync", action="store_false", default=None,
+                   help="music: keep the model's own pace and timing instead of the music's tempo and beats")
     g.add_argument("--model", help="model bundle folder (default: the model shipped in assets/)")
     g.add_argument("--text-weights", help="CLIP ViT-B/32 weights, for a model trained with CLIP")
 
@@ -159,7 +161,8 @@ def options_from_args(a, base=None):
 
     given = {"seed": a.seed, "samples": a.samples, "decoder": a.decoder, "steps": a.steps,
              "temperature": a.temperature, "top_k": a.top_k, "top_p": a.top_p,
-             "cleanup": getattr(a, "cleanup", None), "audio_hop": getattr(a, "audio_hop", None)}
+             "cleanup": getattr(a, "cleanup", None), "audio_hop": getattr(a, "audio_hop", None),
+             "beat_sync": getattr(a, "beat_sync", None)}
     return replace(base or Options(), **{k: v for k, v in given.items() if v is not None}).validate()
 
 

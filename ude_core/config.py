@@ -103,6 +103,7 @@ class UDEConfig:
     downsample: int = 4        # frames per motion token
     window_frames: int = 160   # training window, 8 s
     audio_hop: int = 1         # tokens the music window slides per MATE encoding; 1 = the authors' window
+    beat_sync_bpm: float = 100.0  # the model's own pace with music, in motion beats per minute (beatsync)
     audio_dim: int = 438
     audio_fps: int = 60
     vq: VQConfig = field(default_factory=VQConfig)
@@ -158,6 +159,7 @@ class UDEConfig:
         need(self.utt.max_cond_len >= self.mate.max_len, "utt.max_cond_len must be at least mate.max_len")
         need(self.utt.block_size >= self.window_tokens, "utt.block_size must hold a window of tokens")
         need(1 <= self.audio_hop <= self.window_tokens, "audio_hop must be between 1 and a window of tokens")
+        need(20 <= self.beat_sync_bpm <= 300, "beat_sync_bpm must be between 20 and 300")
         need(self.dmd.schedule in ("linear", "cosine"), f"unknown diffusion schedule {self.dmd.schedule!r}")
         need(self.dmd.sampler in ("ddpm", "ddim"), f"unknown sampler {self.dmd.sampler!r}")
         need(0 < self.dmd.sample_steps <= self.dmd.num_steps, "dmd.sample_steps must be in 1..num_steps")

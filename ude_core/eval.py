@@ -17,7 +17,8 @@ fixed seed, same candidates for every method, cosine similarity of the contrasti
 FID_k/FID_m against the ground-truth text clips, Div_k/Div_m and APE/AVE. Music clips get
 the Beat Align Score, FID/Div against the ground-truth music clips and APE/AVE. Both get
 the foot figures (skate, skate_share, penetration, float) for the model and the ground
-truth; `--no-cleanup` evaluates the model without its foot clean-up. See
+truth; `--no-cleanup` evaluates the model without its foot clean-up, `--no-beat-sync` its
+music without the beat sync. See
 `ude_core.metrics` for the definitions and the JSON's "protocol" block for the rates used.
 
 The evaluator (`ude_core.evaluator`) is read from --evaluator, by default `evaluator/`
@@ -68,6 +69,7 @@ class EvalOptions:
     device: str = "cpu"  # for training the evaluator on demand
     cleanup: bool = True  # the pipeline's foot clean-up (ude_core.cleanup)
     audio_hop: int | None = None  # the music window's hop in tokens; None: the model's
+    beat_sync: bool = True  # the pipeline's beat sync (ude_core.beatsync)
 
 
 class _DatasetMusicPipeline(UDEPipeline):
@@ -78,13 +80,10 @@ class _DatasetMusicPipeline(UDEPipeline):
         super().__init__(bundle, text_encoder, text_weights)
         self.music: dict[str, np.ndarray] = {}
 
-    def _audio_features(self, seg):
-        import torch
-
+    def _raw_audio_features(self, seg):
         if not seg.path.startswith(MUSIC_PREFIX):
-            return super()._audio_features(seg)
-        raw = torch.from_numpy(np.array(self.music[seg.path], dtype=np.float32))
-        return (raw - self._stat("audio_mean", raw.shape[1])) / self._stat("audio_std", raw.shape[1])
+            return super()._raw_audio_features(seg)
+        return np.asarray(self.music[seg.path], dtype=np.float32)
 
 
 def _say(msg: str) -> None:
@@ -279,7 +278,8 @@ def _generate(pipe, ds, text, music, opts: EvalOptions) -> tuple[list, list]:
     """One motion per clip, of the clip's length: from its first text or from its music."""
     from .job import Options, Segment
 
-    options = dict(decoder=opts.decoder, steps=opts.steps, cleanup=opts.cleanup, audio_hop=opts.audio_hop)
+    options = dict(decoder=opts.decoder, steps=opts.steps, cleanup=opts.cleanup, audio_hop=opts.audio_hop,
+                   beat_sync=opts.beat_sync)
     gen_text, gen_music = [], []
     feet = {"text": [], "music": []}
     for i, c in enumerate(text):
@@ -455,7 +455,7 @@ def cmd_eval(a) -> int:
         raise UDEError("--out is for `ude eval train-evaluator`; the results go to --json")
     opts = EvalOptions(data=a.data, model=a.model, evaluator=a.evaluator, split=a.split, seed=a.seed,
                        decoder=a.decoder, steps=a.steps, limit=a.limit, text_weights=a.text_weights,
-                       cleanup=a.cleanup, audio_hop=a.audio_hop,
+                       cleanup=a.cleanup, audio_hop=a.audio_hop, beat_sync=a.beat_sync,
                        evaluator_steps=a.evaluator_steps, device=a.device)
     if not Path(a.json).parent.is_dir():
         raise UDEError(f"{a.json}: folder {Path(a.json).parent} does not exist")
@@ -518,6 +518,8 @@ def add_eval_parser(subparsers) -> argparse.ArgumentParser:
                    help="tokens the music window slides per step (default: the model's)")
     p.add_argument("--no-cleanup", dest="cleanup", action="store_false",
                    help="evaluate the decoded motion without the foot clean-up")
+    p.add_argument("--no-beat-sync", dest="beat_sync", action="store_false",
+                   help="evaluate the model's music motion without the beat sync")
     p.add_argument("--text-weights", help="CLIP ViT-B/32 weights, for a model trained with CLIP")
     p.add_argument("--out", help="train-evaluator: the evaluator folder to write")
     p.add_argument("--evaluator-steps", type=int, default=2000, help="evaluator training steps")

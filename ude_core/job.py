@@ -83,6 +83,7 @@ class Options:
     top_p: float | None = None
     cleanup: bool = True  # plant the feet (ude_core.cleanup): foot locking, leg IK, grounding
     audio_hop: int | None = None  # tokens the music window slides per step; None: the model's
+    beat_sync: bool = True  # music: the motion takes the music's tempo and lands on its beats (beatsync)
 
     def validate(self) -> "Options":
         if self.decoder not in ("vq", "dmd"):
@@ -101,8 +102,9 @@ class Options:
             raise UDEError(f"top_p must be in (0, 1], got {self.top_p}")
         if self.audio_hop is not None and not 1 <= self.audio_hop <= 40:
             raise UDEError(f"audio_hop must be between 1 and 40 tokens, got {self.audio_hop}")
-        if not isinstance(self.cleanup, bool):
-            raise UDEError(f"cleanup must be true or false, got {self.cleanup!r}")
+        for name in ("cleanup", "beat_sync"):
+            if not isinstance(getattr(self, name), bool):
+                raise UDEError(f"{name} must be true or false, got {getattr(self, name)!r}")
         return self
 
 
@@ -147,7 +149,8 @@ def _segment(raw, where: str, base: Path) -> Segment:
 def _options(raw: dict, defaults: Options, where: str) -> Options:
     kw = {}
     for key in _OPTION_KEYS & set(raw):
-        kind = {"decoder": str, "temperature": float, "top_p": float, "cleanup": bool}.get(key, int)
+        kind = {"decoder": str, "temperature": float, "top_p": float, "cleanup": bool,
+                "beat_sync": bool}.get(key, int)
         kw[key] = _typed(raw[key], kind, f"{where}.{key}")
     try:
         return replace(defaults, **kw).validate()

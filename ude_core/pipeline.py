@@ -27,7 +27,9 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from . import beatsync
 from . import features as feats
+from .audio import music_beats
 from .errors import Cancelled, UDEError
 from .job import Options, Segment
 from .motion import KIND_AUDIO, KIND_TEXT, Motion
@@ -124,9 +126,8 @@ class UDEPipeline:
             glob, seq, mask = self.bundle.mate(hidden.float(), mask, "text")
         return glob.expand(batch, -1), seq.expand(batch, -1, -1), mask.expand(batch, -1)
 
-    def _audio_features(self, seg: Segment):
-        import torch
-
+    def _raw_audio_features(self, seg: Segment) -> np.ndarray:
+        """(N, 438) features of the segment's music, 60 fps, before normalisation."""
         from .audio import features_from_file
 
         try:  # the same range of the same, unchanged file: its features are already known
@@ -135,13 +136,17 @@ class UDEPipeline:
         except OSError:
             key = None
         if key is not None and self._last_features[0] == key:
-            raw = self._last_features[1]
-        else:
-            raw = features_from_file(seg.path, seg.start, seg.end, refuse_silence=True)
-            self._last_features = (key, raw)
+            return self._last_features[1]
+        raw = features_from_file(seg.path, seg.start, seg.end, refuse_silence=True)
+        self._last_features = (key, raw)
+        return raw
+
+    def _normalise_audio(self, raw: np.ndarray):
+        import torch
+
         mean = self._stat("audio_mean", raw.shape[1])
         std = self._stat("audio_std", raw.shape[1])
-        return (torch.from_numpy(np.ascontiguousarray(raw)).float() - mean) / std
+        return (torch.from_numpy(np.ascontiguousarray(raw, dtype=np.float32)) - mean) / std
 
     # --- token sampling ---------------------------------------------------------------
     def _sample_kw(self, ctx: _Context) -> dict:
@@ -171,15 +176,15 @@ class UDEPipeline:
             tail = out[:, -context:]
         return torch.cat(new, dim=1)
 
-    def _audio_tokens(self, seg: Segment, prefix, ctx: _Context, batch: int):
-        """The authors' sliding window, see the module docstring."""
+    def _audio_tokens(self, seg: Segment, raw: np.ndarray, prefix, ctx: _Context, batch: int):
+        """The authors' sliding window over raw features (N, 438), see the module docstring."""
         import torch
 
         from .utt import audio_slots, sample_logits
 
         cfg, utt, mate = self.config, self.bundle.utt, self.bundle.mate
         per, win = cfg.audio_per_token, cfg.window_tokens
-        audio = self._audio_features(seg)
+        audio = self._normalise_audio(raw)
         n = audio.shape[0] // per
         if n < 1:
             raise UDEError(f"{seg.path}: audio range is shorter than one motion token "
@@ -296,14 +301,25 @@ class UDEPipeline:
         generator = torch.Generator().manual_seed(int(options.seed))
         ctx = _Context(options, generator, progress or (lambda stage, fraction: None), cancel or (lambda: False))
         b = options.samples
-        pieces, spans, prefix = [], [], None
+        d = self.config.downsample
+        pieces, spans, prefix = [], [], None  # spans: (first frame, end frame, output frames, sync)
         for i, seg in enumerate(segments):
             ctx.progress(f"segment {i + 1}/{len(segments)}: {seg.kind}", 0.0)
-            fn = self._text_tokens if seg.kind == "text" else self._audio_tokens
-            toks = fn(seg, prefix, ctx, b)
+            sync = None
+            if seg.kind == "text":
+                toks = self._text_tokens(seg, prefix, ctx, b)
+                frames = toks.shape[1] * d
+            else:
+                raw = self._raw_audio_features(seg)
+                frames = raw.shape[0] // self.config.audio_per_token * d  # the music's length
+                if options.beat_sync:
+                    sync = beatsync.plan(music_beats(raw) / self.config.audio_fps, self.config.beat_sync_bpm)
+                if sync is not None:
+                    raw = beatsync.stretch_features(raw, sync.scale)
+                toks = self._audio_tokens(seg, raw, prefix, ctx, b)
+            first = spans[-1][1] if spans else 0
+            spans.append((first, first + toks.shape[1] * d, frames, sync))
             pieces.append(toks)
-            spans.append((sum(p.shape[1] for p in pieces[:-1]), sum(p.shape[1] for p in pieces),
-                          KIND_TEXT if seg.kind == "text" else KIND_AUDIO))
             prefix = toks[:, -PREFIX_TOKENS:]
         tokens = torch.cat(pieces, dim=1)
         frames = self._decode(tokens, ctx)
@@ -311,12 +327,15 @@ class UDEPipeline:
         mean = self._stat("motion_mean", self.config.frame_dim)
         std = self._stat("motion_std", self.config.frame_dim)
         frames = (frames * std + mean).numpy()
-        d = self.config.downsample
-        seg_frames = np.array([(a * d, e * d, k) for a, e, k in spans], dtype=np.int64)
+        ends = np.cumsum([f for _, _, f, _ in spans])
+        kinds = [KIND_TEXT if s.kind == "text" else KIND_AUDIO for s in segments]
+        seg_frames = np.array([(e - f, e, k) for (_, _, f, _), e, k in zip(spans, ends, kinds)], dtype=np.int64)
         texts = [s.prompt if s.kind == "text" else Path(s.path).name for s in segments]
         motions = []
         for j in range(b):
             m = feats.decode(frames[j], self.frame_repr, fps=self.config.fps)
+            if any(sync is not None for *_, sync in spans):
+                m = beatsync.apply(m, spans)
             m.tokens, m.segments, m.texts = tokens[j].numpy(), seg_frames, texts
             if options.cleanup:
                 from .cleanup import clean_motion
