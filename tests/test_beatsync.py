@@ -138,3 +138,15 @@ def test_beat_sync_option_in_jobs_and_validation(tmp_path):
     assert job.options.beat_sync is False
     with pytest.raises(Exception, match="beat_sync"):
         parse_job_text('beat_sync = 1\n[[segments]]\nkind = "text"\nprompt = "x"\nseconds = 1\n', tmp_path)
+
+
+def test_cli_switch():
+    import argparse
+
+    from ude_core.cli import add_generate_arguments, options_from_args
+
+    parser = argparse.ArgumentParser()
+    add_generate_arguments(parser)
+    assert options_from_args(parser.parse_args(["--audio", "x.wav"])).beat_sync is True
+    assert options_from_args(parser.parse_args(["--audio", "x.wav", "--no-beat-sync"])).beat_sync is False
+    assert options_from_args(parser.parse_args(["--audio", "x.wav"]), Options(beat_sync=False)).beat_sync is False

@@ -24,7 +24,7 @@ def song(tmp_path_factory):
 
 
 @pytest.mark.parametrize("aligned", [False, True])
-def test_condition_cache_gives_the_logits_of_the_full_recomputation(aligned):
+def test_condition_cache_samples_what_the_full_recomputation_samples(aligned):
     torch.manual_seed(0)
     mate = MATE(MATEConfig(width=32, heads=2, ff=64, layers=1), text_dim=16).eval()
     utt = UTT(UTTConfig(width=32, heads=2, layers=3, noise_dim=8, aligned_audio=aligned), 50, 32).eval()
@@ -32,12 +32,14 @@ def test_condition_cache_gives_the_logits_of_the_full_recomputation(aligned):
         torch.nn.init.normal_(utt.slot_proj.weight, 0.0, 0.1)
     with torch.inference_mode():
         glob, seq, mask = mate(torch.randn(3, 480, 438), None, "audio")
-        z, tokens, slots = utt.draw_noise(3), torch.randint(0, 50, (3, 39)), audio_slots(seq, 12)
-        want = utt.logits_for_next(glob, seq, mask, tokens, z=z, slots=slots)
+        z, tokens, slots = utt.draw_noise(3), torch.randint(0, 50, (3, 32)), audio_slots(seq, 12)
+        want = utt.sample(glob, seq, mask, 8, prefix=tokens, z=z, slots=slots, use_cache=False,
+                          generator=torch.Generator().manual_seed(1))
         caches, cond_mask = utt.condition_cache(glob, seq, mask, z)
-        got = utt.logits_after(caches, cond_mask, tokens, slots=slots)
-    assert torch.allclose(got, want, atol=1e-5)
-    assert not torch.allclose(got[0], got[1])  # the windows really differ
+        got = utt.sample_after(caches, cond_mask, 8, prefix=tokens, slots=slots,
+                               generator=torch.Generator().manual_seed(1))
+    assert torch.equal(got, want)
+    assert not torch.equal(got[0, 32:], got[1, 32:])  # the windows really differ
 
 
 @pytest.fixture(scope="module", params=["default", "paper"])
@@ -57,7 +59,8 @@ def test_fast_paths_give_the_reference_recomputation_s_motion(tiny_pipe, song):
     runs = {}
     for recompute in (True, False, False):  # the second fast run reuses the song's features
         tiny_pipe.recompute = recompute
-        runs.setdefault(recompute, []).append(tiny_pipe.generate(segs, Options(seed=5, samples=2, top_k=20)))
+        runs.setdefault(recompute, []).append(  # without beat sync: the authors' work, token for token
+            tiny_pipe.generate(segs, Options(seed=5, samples=2, top_k=20, beat_sync=False)))
     tiny_pipe.recompute = False
     ref = runs[True][0]
     assert len(ref[0].tokens) == 10 + int(9.5 * 60) // 12  # the window slid

@@ -162,3 +162,12 @@ def test_switch_off_keys_no_contacts_and_keeps_existing_animation(walk):
     paths = {fc.data_path for fc in keys.action_fcurves(second)}
     assert not any("ude_contact_" in p for p in paths)
     assert walk.calls[-1][1].cleanup is False
+
+
+def test_beat_sync_switch_reaches_the_engine(walk):
+    rig = tb.mixamo_apose()
+    generate(rig)
+    assert walk.calls[-1][1].beat_sync is True
+    bpy.context.scene.ude.beat_sync = False
+    generate(rig)
+    assert walk.calls[-1][1].beat_sync is False

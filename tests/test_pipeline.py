@@ -83,9 +83,9 @@ def test_audio_length_follows_the_range(pipe, song):
 
 def test_long_audio_slides_the_window(pipe, song, monkeypatch):
     calls = []
-    original = pipe.bundle.utt.logits_after  # one sliding step of the fast path
-    monkeypatch.setattr(pipe.bundle.utt, "logits_after",
-                        lambda *a, **k: calls.append(a[2].shape[1]) or original(*a, **k))
+    original = pipe.bundle.utt.sample_after  # one sliding step of the fast path
+    monkeypatch.setattr(pipe.bundle.utt, "sample_after",
+                        lambda *a, **k: calls.append(k["prefix"].shape[1]) or original(*a, **k))
     (m,) = pipe.generate([Segment("audio", path=str(song))], Options(beat_sync=False))  # one token per slot
     tokens = int(10.5 * 60) // 12
     assert len(m.tokens) == tokens and m.num_frames == 4 * tokens
@@ -101,7 +101,8 @@ def test_audio_hop_slides_several_tokens_per_window(pipe, song, monkeypatch):
     (hop,) = pipe.generate([Segment("audio", path=str(song))], Options(seed=4, audio_hop=8, beat_sync=False))
     tokens = int(10.5 * 60) // 12
     assert len(hop.tokens) == tokens and hop.num_frames == 4 * tokens
-    assert len(windows) == 1 + -(-(tokens - 40) // 8) and {w[1] for w in windows} == {480}
+    # MATE encodes the first window, then batches of windows: one per 8 tokens
+    assert sum(w[0] for w in windows) == 1 + -(-(tokens - 40) // 8) and {w[1] for w in windows} == {480}
     np.testing.assert_array_equal(hop.tokens[:40], one.tokens[:40])  # the first window is the same
     pipe.recompute = True
     try:

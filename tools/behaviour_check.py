@@ -1,12 +1,13 @@
 """Does the model follow the prompt and the music? Figures on inputs it never saw.
 
-    python tools/behaviour_check.py [--model DIR] [--samples 8] [--json OUT]
+    python tools/behaviour_check.py [--model DIR] [--samples 8] [--json OUT] [--music-only]
 
 Each check contrasts two prompts written in phrasings outside the training templates
 and measures one physical quantity on the generated motion (several seeds each):
 limb (which wrist rises), direction (forward vs backward travel), speed (run vs walk),
 style (energy of an energetic vs a tired person). For music it renders songs at tempos
-and seeds not used in training and measures the motion's beat rate and Beat Align Score.
+and seeds not used in training and measures the motion's pace, joint speed and Beat Align
+Score, with the pipeline's beat sync and without it.
 """
 
 from __future__ import annotations
@@ -79,32 +80,43 @@ def run_text(pipe, samples: int, seconds: float = 4.0) -> dict:
 
 
 def run_music(pipe, samples: int, seconds: float = 12.0) -> dict:
+    """Per song: the Beat Align Score (and against as many beats at random times), the
+    motion's pace (60 / the median interval between its kinematic beats) and its mean joint
+    speed, with the beat sync and without (the model alone); plus the model's own pace over
+    all songs, the figure `beat_sync_bpm` in a model's config should hold."""
     import soundfile as sf
 
     from ude_core.audio import features_from_file, music_beats
-    from ude_core.music import synthesize
+    from ude_core.music import motion_beat_times, natural_tempo, synthesize
 
-    out = {}
+    out, own = {}, []
     with tempfile.TemporaryDirectory() as tmp:
         for bpm in (84.0, 112.0, 140.0, 168.0):
             song = synthesize(seconds, bpm=bpm, seed=90210 + int(bpm))  # seeds outside the data build's
             path = Path(tmp) / f"song{bpm:g}.wav"
             sf.write(path, song.samples, song.sample_rate)
             beats = music_beats(features_from_file(path))
-            motions = pipe.generate([Segment("audio", path=str(path))], Options(seed=5, samples=samples))
-            bas, rate = [], []
-            for m in motions:
-                j = m.joints()
-                bas.append(metrics.music_beat_align_score(j, m.fps, beats))
-                mb = metrics.motion_beats(metrics.resample_joints(j, m.fps, 60.0))
-                rate.append(len(mb) / m.seconds * 60.0)  # motion beats per minute
-            # a control: as many beats at random times
             rand_beats = np.sort(np.random.default_rng(1).uniform(0, seconds * 60, len(beats)))
-            control = [metrics.music_beat_align_score(m.joints(), m.fps, rand_beats) for m in motions]
-            out[f"{bpm:g}bpm"] = {"genre": song.genre, "bas": round(float(np.mean(bas)), 4),
-                                  "bas_random_beats": round(float(np.mean(control)), 4),
-                                  "motion_beats_per_minute": round(float(np.mean(rate)), 1),
-                                  "music_beats": int(len(beats))}
+            row = {"genre": song.genre, "music_beats": int(len(beats)),
+                   "tracked_bpm": round(float(natural_tempo(beats / 60.0) or 0.0), 1)}
+            for name, sync in (("beat_sync", True), ("model_alone", False)):
+                motions = pipe.generate([Segment("audio", path=str(path))],
+                                        Options(seed=5, samples=samples, beat_sync=sync))
+                bas, control, pace, speed = [], [], [], []
+                for m in motions:
+                    j = m.joints()
+                    bas.append(metrics.music_beat_align_score(j, m.fps, beats))
+                    control.append(metrics.music_beat_align_score(j, m.fps, rand_beats))
+                    pace.append(natural_tempo(motion_beat_times(m)) or 0.0)
+                    speed.append(np.linalg.norm(np.diff(j, axis=0), axis=-1).mean() * m.fps)
+                if not sync:
+                    own += pace
+                row[name] = {"bas": round(float(np.mean(bas)), 4),
+                             "bas_random_beats": round(float(np.mean(control)), 4),
+                             "pace_bpm": round(float(np.mean(pace)), 1),
+                             "joint_speed": round(float(np.mean(speed)), 3)}
+            out[f"{bpm:g}bpm"] = row
+    out["model_pace_bpm"] = round(float(np.median(own)), 1)
     return out
 
 
@@ -113,9 +125,11 @@ def main(argv=None) -> int:
     p.add_argument("--model")
     p.add_argument("--samples", type=int, default=8)
     p.add_argument("--json")
+    p.add_argument("--music-only", action="store_true", help="skip the text checks")
     a = p.parse_args(argv)
     pipe = UDEPipeline.load(a.model)
-    result = {"text": run_text(pipe, a.samples), "music": run_music(pipe, a.samples)}
+    result = {"music": run_music(pipe, a.samples)} if a.music_only else \
+        {"text": run_text(pipe, a.samples), "music": run_music(pipe, a.samples)}
     text = json.dumps(result, indent=2)
     print(text)
     if a.json:

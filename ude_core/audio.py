@@ -214,12 +214,13 @@ def features_from_file(path: str | os.PathLike, start: float | None = None,
     return audio_features(samples)
 
 
-def audio_features(samples: np.ndarray, chunk_seconds: float = 15.0,
+def audio_features(samples: np.ndarray, chunk_seconds: float = 60.0,
                    margin_seconds: float = 2.0) -> np.ndarray:
     """(N, 438) float32 features of mono 30720 Hz samples, N = 1 + len // 512.
 
-    `chunk_seconds` bounds memory; each chunk is computed with `margin_seconds` of
-    neighbouring audio on both sides and trimmed. The margin must cover what one frame
+    `chunk_seconds` bounds memory (shorter chunks cost more time: each builds the CQT
+    filters again and computes its margins twice); each chunk is computed with
+    `margin_seconds` of neighbouring audio on both sides and trimmed. The margin must cover what one frame
     depends on: HPSS's 31-frame median filter and STFT (about 0.35 s) plus the longest
     CQT filter (about 0.8 s to each side, at C1), so with 2 s chunking changes the
     result only by float rounding.

@@ -260,7 +260,8 @@ def bench_model(pipe, opts: BenchOptions, song30: Path, say) -> dict:
 
     for name, segs, options in (("text_8s_vq", text, Options(seed=0)),
                                 ("text_8s_dmd_ddim20", text, Options(seed=0, decoder="dmd", steps=20)),
-                                ("audio_30s_vq", audio, Options(seed=0, audio_hop=1))):
+                                # the authors' work, token for token: their window, no beat sync
+                                ("audio_30s_vq", audio, Options(seed=0, audio_hop=1, beat_sync=False))):
         pipe.recompute = False
         fast = timed(name, lambda: generate(segs, options))
         if name == "text_8s_dmd_ddim20":  # the decoder has no cache: the reference would only repeat
@@ -278,11 +279,11 @@ def bench_model(pipe, opts: BenchOptions, song30: Path, say) -> dict:
     r["model_audio_hop"] = cfg.audio_hop
     if cfg.audio_hop > 1:  # what the model does by default: not the authors' window, so no identity check
         timed("audio_30s_vq_model_hop", lambda: generate(audio, Options(seed=0)))
-        say(f"  30 s audio->motion, the model's window hop of {cfg.audio_hop} tokens: "
+        say(f"  30 s audio->motion, the model's defaults (window hop of {cfg.audio_hop} tokens, beat sync): "
             f"{r['audio_30s_vq_model_hop']:.3f} s")
     if opts.full or opts.quick or cfg.name.startswith("default"):
         # generating again from the same song (another seed, say) reuses its features
-        timed("audio_30s_vq_same_song_again", lambda: pipe.generate(audio, Options(seed=1, audio_hop=1)))
+        timed("audio_30s_vq_same_song_again", lambda: pipe.generate(audio, Options(seed=1)))
         say(f"  30 s audio->motion again, same song: {r['audio_30s_vq_same_song_again']:.3f} s")
     r["peak_memory_mb_so_far"] = peak_mb()
     r["cpu_seconds"] = cpu
@@ -345,7 +346,8 @@ def _targets(res: dict) -> list[dict]:
             ("paper: 30 s audio speed-up over the published 57 s",
              round(PUBLISHED["audio_30s_vq"] / p["audio_30s_vq"], 2), ">=", 5.0)]
     if "audio_30s_vq_model_hop" in d:
-        rows.insert(3, (f"default: 30 s audio->motion, VQ, the model's window hop ({d['model_audio_hop']} tokens)",
+        rows.insert(3, (f"default: 30 s audio->motion, VQ, the model's defaults (window hop {d['model_audio_hop']}, "
+                        "beat sync)",
                         d["audio_30s_vq_model_hop"], "<=", 3.0))
     b = res.get("blender", {})
     if "keys_write" in b:
@@ -429,7 +431,7 @@ def table(res: dict) -> str:
             ("8 s text->motion, VQ, reference", "text_8s_vq_reference", "text_8s_vq"),
             ("8 s text->motion, DMD 20 DDIM", "text_8s_dmd_ddim20", None),
             ("30 s audio->motion, VQ (window hop 1, the authors')", "audio_30s_vq", None),
-            ("30 s audio->motion, VQ, the model's own window hop", "audio_30s_vq_model_hop", None),
+            ("30 s audio->motion, VQ, the model's defaults (its window hop, beat sync)", "audio_30s_vq_model_hop", None),
             ("30 s audio->motion, VQ, reference", "audio_30s_vq_reference", "audio_30s_vq"),
             ("30 s audio->motion again, same song", "audio_30s_vq_same_song_again", None),
             ("bench process peak memory so far (MB, both models loaded)", "peak_memory_mb_so_far", None)]

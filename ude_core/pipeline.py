@@ -15,7 +15,7 @@ With `audio_hop` h > 1 (the model's config, or Options) the window slides h toke
 a time and predicts h tokens from each, as the first window predicts all of its own: h
 times fewer MATE encodings, the cost that dominates music. The window then ends at the
 last of its h slots, so the earlier ones hear up to h-1 slots of music ahead of them and
-as much less of the music behind.
+as much less of the music behind. Music segments are beat-synced afterwards (beatsync).
 """
 
 from __future__ import annotations
@@ -180,7 +180,7 @@ class UDEPipeline:
         """The authors' sliding window over raw features (N, 438), see the module docstring."""
         import torch
 
-        from .utt import audio_slots, sample_logits
+        from .utt import audio_slots
 
         cfg, utt, mate = self.config, self.bundle.utt, self.bundle.mate
         per, win = cfg.audio_per_token, cfg.window_tokens
@@ -207,40 +207,38 @@ class UDEPipeline:
             cond, skw = encode(0, first)
             tokens = utt.sample(*cond, first - p, prefix=prefix, z=z, use_cache=not self.recompute, **skw)
             hop = ctx.options.audio_hop or cfg.audio_hop
-            if hop > 1 or self.recompute:
-                # Slide `hop` tokens per encoding: each window samples its last `hop` slots
-                # after the tokens already inside it, the way the first window samples all.
-                # Recomputing with hop 1 is the authors' window, step for step.
-                for s in range(first, slots, hop):
+            # After the first window, each window samples its last `hop` slots after the
+            # tokens already inside it, the way the first window samples all of its own.
+            # Hop 1 is the authors' window, step for step.
+            steps = [(s, min(hop, slots - s)) for s in range(first, slots, hop)]
+            if self.recompute:
+                for s, h in steps:
                     ctx.check()
                     ctx.progress("sampling tokens", (s - p) / n)
-                    h = min(hop, slots - s)
                     cond, skw = encode(s + h - win, win)
-                    out = utt.sample(*cond, h, prefix=tokens[:, -(win - h):], z=z,
-                                     use_cache=not self.recompute, **skw)
+                    out = utt.sample(*cond, h, prefix=tokens[:, -(win - h):], z=z, use_cache=False, **skw)
                     tokens = torch.cat([tokens, out[:, win - h:]], dim=1)
                 return tokens[:, p:]
             # The same steps, fast: a window's condition does not depend on the tokens, so
             # MATE and the UTT's condition keys run for a batch of windows at once and each
-            # step recomputes only its 40 motion positions. Batches stay ~64 MB (10 minutes
-            # of music need no more memory than 30 s).
+            # window then runs only its motion positions. Batches stay ~64 MB (10 minutes of
+            # music need no more memory than 30 s).
             d = utt.cfg.width
             chunk = max(1, (64 << 20) // (4 * 2 * len(utt.blocks) * batch * (1 + win * per) * d))
-            for c0 in range(first, slots, chunk):
-                starts = range(c0, min(slots, c0 + chunk))
-                windows = torch.stack([audio[(s - win + 1) * per:(s + 1) * per] for s in starts])
+            for c0 in range(0, len(steps), chunk):
+                part = steps[c0:c0 + chunk]
+                windows = torch.stack([audio[(s + h - win) * per:(s + h) * per] for s, h in part])
                 glob, seq, mask = mate(windows, None, "audio")
                 rep = lambda t: t.repeat_interleave(batch, dim=0)  # noqa: E731  window-major, then samples
-                caches, cond_mask = utt.condition_cache(rep(glob), rep(seq), rep(mask), z.repeat(len(starts), 1))
+                caches, cond_mask = utt.condition_cache(rep(glob), rep(seq), rep(mask), z.repeat(len(part), 1))
                 music = rep(audio_slots(seq, per))
-                for j, s in enumerate(starts):
+                for j, (s, h) in enumerate(part):
                     ctx.check()
                     ctx.progress("sampling tokens", (s - p) / n)
                     rows = slice(j * batch, (j + 1) * batch)
-                    logits = utt.logits_after([(k[rows], v[rows]) for k, v in caches], cond_mask[rows],
-                                              tokens[:, -(win - 1):], slots=music[rows])
-                    nxt = sample_logits(logits, kw["temperature"], kw["top_k"], kw["top_p"], kw["generator"])
-                    tokens = torch.cat([tokens, nxt[:, None]], dim=1)
+                    out = utt.sample_after([(k[rows], v[rows]) for k, v in caches], cond_mask[rows], h,
+                                           prefix=tokens[:, -(win - h):], slots=music[rows], **kw)
+                    tokens = torch.cat([tokens, out[:, win - h:]], dim=1)
         return tokens[:, p:]
 
     # --- decoding -----------------------------------------------------------------------

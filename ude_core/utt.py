@@ -19,7 +19,9 @@ it has to move to arrives where it is needed instead of being found by attention
 
 Sampling keeps a KV-cache: the condition and any given prefix are run once, then one
 token per step. The same masks drive the uncached path, which recomputes everything
-each step and draws the same tokens from the same generator.
+each step and draws the same tokens from the same generator. `condition_cache` +
+`sample_after` split the condition's part off, so that the audio window can compute it
+for a batch of windows ahead of their sampling.
 """
 
 from __future__ import annotations
@@ -253,24 +255,8 @@ class UTT(nn.Module):
         caches.append(self.blocks[-1].attn.kv(self.blocks[-1].ln_1(h)))  # last block: keys only
         return caches, cond_mask
 
-    def logits_after(self, caches, cond_mask, tokens, slots=None):
-        """Logits (B, K) of the token after `tokens` (B, n) under a `condition_cache`:
-        what logits_for_next gives for the same condition, without recomputing it."""
-        self._check_tokens(tokens)
-        ids = torch.cat([self._start(tokens.shape[0], tokens.device), tokens], dim=1)
-        n = ids.shape[1]
-        h, _ = self._run(self._motion(ids, 0, slots), attention_mask(cond_mask, n)[:, :, -n:], caches)
-        return self.head(h[:, -1])
-
     # sampling ----------------------------------------------------------------------------
-    @torch.no_grad()
-    def sample(self, glob, seq, seq_mask, num_tokens: int, prefix=None, temperature: float = 1.0,
-               top_k: int | None = None, top_p: float | None = None, generator=None, z=None,
-               use_cache: bool = True, slots=None) -> torch.Tensor:
-        """Tokens (B, P + num_tokens): the prefix (B, P), kept as given, then new tokens.
-        z=None draws z ~ U(-noise_scale, noise_scale) from `generator` (the demo's recipe);
-        pass zeros for the deterministic variant."""
-        b, device = glob.shape[0], glob.device
+    def _check_prefix(self, prefix, b, device, num_tokens):
         if prefix is None:
             prefix = torch.zeros(b, 0, dtype=torch.long, device=device)
         prefix = prefix.to(device=device, dtype=torch.long)
@@ -281,6 +267,30 @@ class UTT(nn.Module):
         if num_tokens < 0 or total > self.cfg.block_size:
             raise UDEError(f"cannot sample {num_tokens} tokens after {prefix.shape[1]}: "
                            f"the UTT holds at most {self.cfg.block_size}")
+        return prefix
+
+    def _draw(self, h, caches, cond_mask, ids, num_tokens, pick, slots):
+        """The KV-cached steps after a prefill that left hidden states h for ids."""
+        b, out = ids.shape[0], [ids]
+        for i in range(num_tokens):
+            nxt = pick(self.head(h[:, -1]))[:, None]
+            out.append(nxt)
+            if i == num_tokens - 1:
+                break
+            pos = ids.shape[1] + i  # motion position of the token just drawn
+            keys = torch.cat([cond_mask, cond_mask.new_ones(b, pos + 1)], dim=1)
+            h, caches = self._run(self._motion(nxt, pos, slots), keys[:, None, None, :], caches)
+        return torch.cat(out, dim=1)[:, 1:]
+
+    @torch.no_grad()
+    def sample(self, glob, seq, seq_mask, num_tokens: int, prefix=None, temperature: float = 1.0,
+               top_k: int | None = None, top_p: float | None = None, generator=None, z=None,
+               use_cache: bool = True, slots=None) -> torch.Tensor:
+        """Tokens (B, P + num_tokens): the prefix (B, P), kept as given, then new tokens.
+        z=None draws z ~ U(-noise_scale, noise_scale) from `generator` (the demo's recipe);
+        pass zeros for the deterministic variant."""
+        b, device = glob.shape[0], glob.device
+        prefix = self._check_prefix(prefix, b, device, num_tokens)
         if num_tokens == 0:
             return prefix
         was_training = self.training
@@ -297,15 +307,24 @@ class UTT(nn.Module):
                     ids = torch.cat([ids, pick(self.head(h[:, -1]))[:, None]], dim=1)
                 return ids[:, 1:]
             h, caches = self._hidden(cond, cond_mask, ids, slots)  # prefill condition + start + prefix
-            out = [ids]
-            for i in range(num_tokens):
-                nxt = pick(self.head(h[:, -1]))[:, None]
-                out.append(nxt)
-                if i == num_tokens - 1:
-                    break
-                pos = ids.shape[1] + i  # motion position of the token just drawn
-                keys = torch.cat([cond_mask, cond_mask.new_ones(b, pos + 1)], dim=1)
-                h, caches = self._run(self._motion(nxt, pos, slots), keys[:, None, None, :], caches)
-            return torch.cat(out, dim=1)[:, 1:]
+            return self._draw(h, caches, cond_mask, ids, num_tokens, pick, slots)
         finally:
             self.train(was_training)
+
+    @torch.no_grad()
+    def sample_after(self, caches, cond_mask, num_tokens: int, prefix=None, temperature: float = 1.0,
+                     top_k: int | None = None, top_p: float | None = None, generator=None,
+                     slots=None) -> torch.Tensor:
+        """What `sample` draws for the same condition, prefix and generator, from the
+        condition's `condition_cache` instead of the condition itself."""
+        if self.training:
+            raise UDEError("sample_after needs the UTT in eval mode")
+        b, device = cond_mask.shape[0], cond_mask.device
+        prefix = self._check_prefix(prefix, b, device, num_tokens)
+        if num_tokens == 0:
+            return prefix
+        ids = torch.cat([self._start(b, device), prefix], dim=1)
+        n = ids.shape[1]
+        h, caches = self._run(self._motion(ids, 0, slots), attention_mask(cond_mask, n)[:, :, -n:], caches)
+        pick = lambda logits: sample_logits(logits, temperature, top_k, top_p, generator)  # noqa: E731
+        return self._draw(h, caches, cond_mask, ids, num_tokens, pick, slots)
