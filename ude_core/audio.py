@@ -214,7 +214,7 @@ def features_from_file(path: str | os.PathLike, start: float | None = None,
     return audio_features(samples)
 
 
-def audio_features(samples: np.ndarray, chunk_seconds: float = 60.0,
+def audio_features(samples: np.ndarray, chunk_seconds: float = 30.0,
                    margin_seconds: float = 2.0) -> np.ndarray:
     """(N, 438) float32 features of mono 30720 Hz samples, N = 1 + len // 512.
 
@@ -289,21 +289,11 @@ def audio_features(samples: np.ndarray, chunk_seconds: float = 60.0,
         onset = onset[:n]
         out[:, ONSET_COLUMN] = onset
 
-        # Tempograms are frame-local on the onset envelope; chunk them too.
-        tempo_sum = np.zeros(TEMPO_WIN, np.float64)
-        for f0, f1, a, b, j0 in _chunks(n, n, chunk * 4, TEMPO_WIN, hop=1):
-            seg = onset[a:b]
-            tg = librosa.feature.tempogram(onset_envelope=seg, sr=SAMPLE_RATE,
-                                           hop_length=HOP_LENGTH, win_length=TEMPOGRAM_WIN)
-            out[f0:f1, TEMPOGRAM_COLUMNS] = tg[:, j0:j0 + f1 - f0].T
-            tg = librosa.feature.tempogram(onset_envelope=seg, sr=SAMPLE_RATE,
-                                           hop_length=HOP_LENGTH, win_length=TEMPO_WIN)
-            tempo_sum += tg[:, j0:j0 + f1 - f0].sum(axis=1, dtype=np.float64)
-            del tg
-
+        out[:, TEMPOGRAM_COLUMNS] = tempogram(onset, TEMPOGRAM_WIN, chunk * 4)
         if onset.any():
             # beat_track's own tempo estimate, from the chunked 8 s tempogram's mean.
-            bpm = librosa.feature.tempo(tg=(tempo_sum / n).astype(np.float32)[:, None],
+            tempo_mean = tempogram(onset, TEMPO_WIN, chunk * 4).mean(axis=0, dtype=np.float64)
+            bpm = librosa.feature.tempo(tg=tempo_mean.astype(np.float32)[:, None],
                                         sr=SAMPLE_RATE, hop_length=HOP_LENGTH)
             _, beats = librosa.beat.beat_track(onset_envelope=onset, sr=SAMPLE_RATE,
                                                hop_length=HOP_LENGTH, bpm=bpm)
@@ -311,6 +301,21 @@ def audio_features(samples: np.ndarray, chunk_seconds: float = 60.0,
 
     # Silence and degenerate inputs must still give usable numbers.
     np.nan_to_num(out, copy=False, nan=0.0, posinf=0.0, neginf=0.0)
+    return out
+
+
+def tempogram(onset: np.ndarray, win_length: int = TEMPOGRAM_WIN,
+              chunk: int = 4 * 60 * AUDIO_FPS) -> np.ndarray:
+    """(N, win_length) librosa tempogram of a 60 fps onset envelope. It is frame-local,
+    so it is computed in chunks (with 8 s of margin) in bounded memory for any length."""
+    import librosa
+
+    n = len(onset)
+    out = np.zeros((n, win_length), np.float32)
+    for f0, f1, a, b, j0 in _chunks(n, n, chunk, TEMPO_WIN, hop=1):
+        tg = librosa.feature.tempogram(onset_envelope=np.ascontiguousarray(onset[a:b]), sr=SAMPLE_RATE,
+                                       hop_length=HOP_LENGTH, win_length=win_length)
+        out[f0:f1] = tg[:, j0:j0 + f1 - f0].T
     return out
 
 
@@ -342,7 +347,10 @@ def _median(x: np.ndarray, size: int, axis: int) -> np.ndarray:
 
 def _chunks(n: int, length: int, chunk: int, margin: int, hop: int = HOP_LENGTH):
     """Yield (f0, f1, s0, s1, j0): core frames [f0, f1), the sample range [s0, s1) to
-    compute on, and the index of frame f0 inside that range's frames."""
+    compute on, and the index of frame f0 inside that range's frames. The chunks are of
+    equal size, within 1.5 x `chunk` (a 30.01 s song is one chunk, not 30 s and a sliver
+    that costs a whole CQT filter bank of its own)."""
+    chunk = -(-n // max(1, round(n / chunk)))
     for f0 in range(0, n, chunk):
         f1 = min(n, f0 + chunk)
         s0 = max(0, f0 - margin) * hop

@@ -61,30 +61,27 @@ def plan(beat_times, model_bpm: float) -> SyncPlan | None:
     return SyncPlan(beats=beats, music_bpm=float(bpm), ratio=float(ratio), scale=scale)
 
 
-def stretch_features(raw: np.ndarray, scale: float) -> np.ndarray:
+def stretch_features(raw: np.ndarray, scale: float, block: int = 8192) -> np.ndarray:
     """Raw 60 fps audio features (N, 438) as if the music played `1 / scale` times as
-    fast: round(N * scale) frames, beats moved with it, tempogram of the new onsets."""
-    import librosa
-
-    from .audio import BEAT_COLUMN, HOP_LENGTH, ONSET_COLUMN, SAMPLE_RATE, TEMPOGRAM_COLUMNS, TEMPOGRAM_WIN
+    fast: round(N * scale) frames, beats moved with it, tempogram of the new onsets
+    (it measures periods in frames: stretched rows would keep the old tempo)."""
+    from .audio import BEAT_COLUMN, ONSET_COLUMN, TEMPOGRAM_COLUMNS, tempogram
 
     raw = np.asarray(raw, dtype=np.float32)
     n = raw.shape[0]
     m = max(1, int(round(n * scale)))
     if m == n:
         return raw.copy()
-    src = np.minimum(np.arange(m) / scale, n - 1)  # source frame of each new frame
-    i0 = np.floor(src).astype(np.int64)
-    i1 = np.minimum(i0 + 1, n - 1)
-    w = (src - i0)[:, None].astype(np.float32)
-    out = raw[i0] * (1 - w) + raw[i1] * w
+    out = np.empty((m, raw.shape[1]), np.float32)
+    for r0 in range(0, m, block):  # in blocks: a long song's temporaries stay small
+        src = np.minimum(np.arange(r0, min(m, r0 + block)) / scale, n - 1)  # source frame of each row
+        i0 = np.floor(src).astype(np.int64)
+        w = (src - i0)[:, None].astype(np.float32)
+        out[r0:r0 + len(src)] = raw[i0] * (1 - w) + raw[np.minimum(i0 + 1, n - 1)] * w
     out[:, BEAT_COLUMN] = 0.0
     beats = np.rint(np.flatnonzero(raw[:, BEAT_COLUMN] > 0.5) * scale).astype(np.int64)
     out[beats[beats < m], BEAT_COLUMN] = 1.0
-    # the tempogram measures periods in frames: stretched rows would keep the old tempo
-    out[:, TEMPOGRAM_COLUMNS] = librosa.feature.tempogram(
-        onset_envelope=np.ascontiguousarray(out[:, ONSET_COLUMN]), sr=SAMPLE_RATE,
-        hop_length=HOP_LENGTH, win_length=TEMPOGRAM_WIN).T[:m]
+    out[:, TEMPOGRAM_COLUMNS] = tempogram(out[:, ONSET_COLUMN])
     return np.nan_to_num(out, copy=False)
 
 

@@ -188,8 +188,16 @@ def _pipelines(opts: BenchOptions, tmp: Path) -> dict:
 # --- measurements ----------------------------------------------------------------------------
 
 def _same(a, b) -> dict:
-    """How far two lists of Motions are apart: tokens identical, largest pose difference."""
+    """How far two lists of Motions are apart: tokens identical, how many leading tokens
+    agree (where they differ, one draw landed within float rounding of a token's boundary
+    and the rest of the sequence follows from it), largest pose difference."""
+    def leading(x, y):
+        d = np.flatnonzero(x != y)
+        return int(d[0]) if len(d) else len(x)
+
     return {"tokens_identical": all(np.array_equal(x.tokens, y.tokens) for x, y in zip(a, b)),
+            "leading_tokens_equal": min(leading(x.tokens, y.tokens) for x, y in zip(a, b)),
+            "tokens": int(len(a[0].tokens)),
             "max_pose_difference": float(max(np.abs(x.poses - y.poses).max() for x, y in zip(a, b)))}
 
 
