@@ -13,7 +13,7 @@ make the training pairs (music.pair_with_music):
    many tokens, at its own pace.
 3. `sync_span`: the decoded motion is played back `scale` times faster, so that it
    lasts as long as the music again, and time-warped (smoothly, each step between beats
-   stretched by at most a quarter or so) so that its kinematic beats land on the music's.
+   stretched by at most 15-35 %) so that its kinematic beats land on the music's.
 
 Off with `Options.beat_sync = False` (`--no-beat-sync`): the motion is then the model's
 alone, as `ude eval` measures it with that flag.
