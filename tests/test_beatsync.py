@@ -2,16 +2,13 @@
 
 import numpy as np
 import pytest
-import soundfile as sf
 
 from ude_core import beatsync
 from ude_core.audio import BEAT_COLUMN, ONSET_COLUMN, TEMPOGRAM_COLUMNS
-from ude_core.bundle import init_bundle
-from ude_core.config import default_config
 from ude_core.job import Options, Segment, parse_job_text
 from ude_core.motion import KIND_AUDIO, KIND_TEXT, Motion
 from ude_core.music import motion_bas, motion_beat_times, natural_tempo
-from ude_core.pipeline import UDEPipeline
+from test_pipeline import model_dir, pipe, song  # noqa: F401  (shared fixtures: a random model, 10.5 s of 120 BPM)
 
 
 def grid(bpm, seconds, offset=0.0):
@@ -101,33 +98,16 @@ def test_apply_syncs_only_audio_spans():
     np.testing.assert_allclose(out.trans[40], audio.trans[0], atol=1e-6)
 
 
-@pytest.fixture(scope="module")
-def pipe(tmp_path_factory):
-    path = tmp_path_factory.mktemp("model") / "ude"
-    init_bundle(path, default_config(), seed=0)
-    return UDEPipeline.load(path)
-
-
-@pytest.fixture(scope="module")
-def song(tmp_path_factory):
-    sr = 22050
-    t = np.arange(int(sr * 6.0)) / sr
-    y = 0.3 * np.sin(2 * np.pi * 440 * t) * (np.sin(2 * np.pi * 2 * t) > 0.5)  # 120 BPM pulses
-    path = tmp_path_factory.mktemp("audio") / "song.wav"
-    sf.write(path, y, sr)
-    return path
-
-
 def test_pipeline_beat_sync_keeps_the_musics_length(pipe, song):
     segs = [Segment("text", prompt="a person waves", seconds=1.0), Segment("audio", path=str(song))]
     (plain,) = pipe.generate(segs, Options(seed=3, beat_sync=False))
     (synced,) = pipe.generate(segs, Options(seed=3))
-    frames = 6 * 60 // 12 * 4
+    frames = int(10.5 * 60) // 12 * 4
     for m in (plain, synced):
         assert m.num_frames == 20 + frames
         assert m.segments.tolist() == [[0, 20, KIND_TEXT], [20, 20 + frames, KIND_AUDIO]]
     # 120 BPM against the random model's assumed 100: 1.2 times the tokens, played faster
-    assert len(plain.tokens) == 5 + frames // 4 and len(synced.tokens) == 5 + round(frames * 1.2) // 4
+    assert len(plain.tokens) == 5 + frames // 4 and len(synced.tokens) == 5 + round(10.5 * 60 * 1.2) // 12
     np.testing.assert_array_equal(plain.tokens[:5], synced.tokens[:5])
     assert not np.array_equal(plain.tokens[5:45], synced.tokens[5:45])  # it heard slower music
 
