@@ -138,14 +138,13 @@ def sync_span(motion: Motion, frames: int, sync: SyncPlan) -> Motion:
     duration = (frames - 1) / motion.fps
     speed = duration / ((motion.num_frames - 1) / motion.fps)  # output seconds per model second
     beats = motion_beat_times(motion) * speed
-    best, best_score = _resize(motion, frames), None
+    best = _resize(motion, frames)
+    best_score = motion_bas(best, sync.beats)
     for max_stretch in MAX_STRETCHES:
         src, dst = snap(beats, sync.beats, duration, max_stretch=max_stretch)
-        if len(src) > 2:
+        if len(src) > 2:  # some beat moved
             candidate = time_warp(motion, src / speed, dst, fps=motion.fps, smooth=True)
             score = motion_bas(candidate, sync.beats)
-            if best_score is None:
-                best_score = motion_bas(best, sync.beats)
             if score > best_score:
                 best, best_score = candidate, score
     return best
@@ -172,7 +171,7 @@ def apply(motion: Motion, spans: list[tuple[int, int, int, SyncPlan | None]]) ->
                         tokens=None, segments=None, contacts=None)
         if sync is not None:
             piece = sync_span(piece, frames, sync)
-        trans.append(np.asarray(piece.trans, dtype=np.float32))
-        poses.append(np.asarray(piece.poses, dtype=np.float32))
+        trans.append(piece.trans)
+        poses.append(piece.poses)
     return replace(motion, trans=np.concatenate(trans), poses=np.concatenate(poses),
                    tokens=None, segments=None, contacts=None)
