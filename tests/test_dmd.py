@@ -175,7 +175,7 @@ def test_condition_is_cached_and_broadcasts():
     t = torch.tensor([1, 50, 99])
     with torch.no_grad():
         direct = dmd(x, t, tokens.expand(3, -1))
-        fn = dmd.eps_fn(tokens)  # one (1, N) condition serves three samples
+        fn = dmd.denoiser(tokens)  # one (1, N) condition serves three samples
         assert torch.allclose(fn(x, t), direct, atol=1e-5)
         other = dmd(x, t, (tokens + 1) % K)
     assert not torch.allclose(other, direct, atol=1e-4)  # the tokens condition the output
@@ -217,3 +217,112 @@ def test_tiny_dmd_overfits_two_clips():
         loss.backward()
         opt.step()
     assert held_out() < first / 4
+
+
+# --- x0 and v prediction, the per-frame condition -------------------------------------------
+def gaussian_x0(mu: float, s: float, diff: GaussianDiffusion):
+    """The exact x0 predictor for data x0 ~ N(mu, s^2): E[x0 | x_t]."""
+    def x0_fn(x, t):
+        ab = diff.alpha_bar[t].to(x.dtype).view(-1, *([1] * (x.dim() - 1)))
+        return mu + ab.sqrt() * s * s * (x - ab.sqrt() * mu) / (ab * s * s + 1 - ab)
+    return x0_fn
+
+
+def gaussian_v(mu: float, s: float, diff: GaussianDiffusion):
+    """The exact v predictor, sqrt(abar) eps - sqrt(1 - abar) x0, from the two above."""
+    eps, x0 = gaussian_eps(mu, s, diff), gaussian_x0(mu, s, diff)
+
+    def v_fn(x, t):
+        ab = diff.alpha_bar[t].to(x.dtype).view(-1, *([1] * (x.dim() - 1)))
+        return ab.sqrt() * eps(x, t) - (1 - ab).sqrt() * x0(x, t)
+    return v_fn
+
+
+@pytest.mark.parametrize("prediction,exact", [("sample", gaussian_x0), ("v", gaussian_v)])
+@pytest.mark.parametrize("sampler,steps,eta", [("ddpm", None, None), ("ddim", 20, 0.0), ("ddim", 50, 1.0)])
+def test_x0_and_v_prediction_sample_as_the_same_denoiser_in_epsilon_form(prediction, exact, sampler, steps, eta):
+    """The exact denoiser written as x0 or v gives the samples it gives written as epsilon."""
+    mu, s = 0.8, 0.25
+    eps_diff, other = GaussianDiffusion(1000), GaussianDiffusion(1000, prediction=prediction)
+    kw = {} if eta is None else {"eta": eta}
+
+    def run(diff, fn):
+        return diff.sample(fn, (256, 3), sampler, steps, generator=torch.Generator().manual_seed(4),
+                           dtype=torch.float64, **kw)
+    a, b = run(eps_diff, gaussian_eps(mu, s, eps_diff)), run(other, exact(mu, s, other))
+    assert torch.allclose(a, b, atol=1e-6)
+    assert b.mean().item() == pytest.approx(mu, abs=0.05)  # spread: test_samplers_recover_gaussian_data...
+
+
+def test_training_loss_targets_x0_or_v():
+    x0, noise, t = torch.randn(2, 8, 3), torch.randn(2, 8, 3), torch.tensor([3, 70])
+    diff = GaussianDiffusion(100, prediction="sample")
+    assert diff.training_loss(lambda x, tt: x0, x0, t=t, noise=noise).item() == 0.0
+    assert diff.training_loss(lambda x, tt: noise, x0, t=t, noise=noise).item() > 0.5
+    diff = GaussianDiffusion(100, prediction="v")
+    ab = diff.alpha_bar[t].float().view(-1, 1, 1)
+    v = ab.sqrt() * noise - (1 - ab).sqrt() * x0
+    assert diff.training_loss(lambda x, tt: v, x0, t=t, noise=noise).item() < 1e-12
+    eps, back = diff.eps_and_x0(v[1:], diff.q_sample(x0, t, noise)[1:], t[1:])
+    assert torch.allclose(back, x0[1:], atol=1e-5) and torch.allclose(eps, noise[1:], atol=1e-5)
+
+
+def test_velocity_term_penalises_jitter_not_an_offset():
+    """Two x0 predictions with the same per-frame error: a constant offset and an offset
+    that flips sign every frame. Only the velocity term tells them apart."""
+    diff = GaussianDiffusion(100, prediction="sample")
+    x0, t = torch.randn(2, 8, 3), torch.tensor([3, 70])
+    flip = torch.tensor([1.0, -1.0]).repeat(4).view(1, 8, 1)
+    smooth = diff.training_loss(lambda x, tt: x0 + 0.1, x0, t=t)
+    jitter = diff.training_loss(lambda x, tt: x0 + 0.1 * flip, x0, t=t)
+    assert smooth.item() == pytest.approx(jitter.item())
+    smooth = diff.training_loss(lambda x, tt: x0 + 0.1, x0, t=t, vel_weight=1.0)
+    jitter = diff.training_loss(lambda x, tt: x0 + 0.1 * flip, x0, t=t, vel_weight=1.0)
+    assert smooth.item() == pytest.approx(0.01) and jitter.item() == pytest.approx(0.01 + 0.04)
+    with pytest.raises(UDEError):
+        GaussianDiffusion(10, prediction="velocity")
+    with pytest.raises(UDEError):
+        default_config().__class__.from_dict({**default_config().to_dict(),
+                                             "dmd": {**default_config().to_dict()["dmd"], "prediction": "x0"}})
+
+
+def frame_dmd():
+    cfg = DMDConfig(width=32, heads=2, ff=64, enc_layers=1, dec_layers=2, dropout=0.0, num_steps=100,
+                    prediction="v", frame_condition=True)
+    return DMD(cfg, D, K, frames_per_token=4)
+
+
+def test_frame_condition_puts_each_token_under_its_frames():
+    torch.manual_seed(0)
+    dmd = frame_dmd().eval()
+    tokens = torch.randint(0, K, (1, 6))
+    x, t = torch.randn(3, 24, D), torch.tensor([1, 50, 99])
+    with torch.no_grad():
+        cond = dmd.condition(tokens)
+        assert cond.per_token.shape == (1, 6, 32) and cond.pooled.shape == (1, 32)
+        assert torch.allclose(dmd.denoiser(tokens)(x, t), dmd(x, t, tokens.expand(3, -1)), atol=1e-5)
+        with pytest.raises(UDEError, match="6 tokens cover 24 frames, not 20"):
+            dmd(x[:, :20], t, tokens)
+    assert tiny_dmd().condition(tokens).per_token is None  # the paper's DMD: the pooled vector only
+
+
+def test_tiny_v_dmd_with_frame_condition_decodes_its_tokens():
+    """Two clips, each its own token sequence: after 300 steps (~3 s) DDIM at 10 steps gives
+    back the clip its tokens name, nearer to it than to the other clip."""
+    torch.manual_seed(0)
+    dmd = frame_dmd()
+    diff = GaussianDiffusion(100, beta_end=0.2, prediction="v")  # x_T is pure noise after 100 steps
+    t_ = torch.linspace(0, 1, 32)
+    clips = torch.stack([torch.stack([torch.sin(2 * math.pi * (k + 1) * t_ + j) for j in range(D)], -1)
+                         for k in range(2)])
+    tokens = torch.stack([torch.arange(8), torch.arange(8, 16)])
+    opt = torch.optim.Adam(dmd.parameters(), 2e-3)
+    for _ in range(300):
+        loss = diff.training_loss(lambda x, t: dmd(x, t, tokens.repeat(8, 1)), clips.repeat(8, 1, 1))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    out = dmd.sample(tokens, diff, steps=10, generator=torch.Generator().manual_seed(0))
+    own = ((out - clips) ** 2).mean(dim=(1, 2))
+    other = ((out - clips.flip(0)) ** 2).mean(dim=(1, 2))
+    assert (own < 0.1).all() and (own < other / 5).all()

@@ -39,7 +39,7 @@ def tiny_config():
         utt=UTTConfig(width=32, heads=2, layers=2, block_size=64, max_cond_len=256, noise_dim=8, dropout=0.0,
                       disc_width=32, disc_heads=2, disc_layers=1),
         dmd=DMDConfig(width=32, heads=2, ff=64, enc_layers=1, dec_layers=1, num_steps=100, sample_steps=5,
-                      dropout=0.0))
+                      dropout=0.0, prediction="v", frame_condition=True))
 
 
 def make_dataset(root, n_train=8, n_val=2, seed=0):
@@ -145,6 +145,22 @@ def test_bundle_stats_are_the_datasets(trained, data):
     out, _ = trained
     with np.load(Path(data) / "stats.npz") as z:
         np.testing.assert_allclose(load_bundle(out).stats["motion_std"].numpy(), z["motion_std"])
+
+
+def test_later_stages_keep_the_bundles_statistics(trained, data, tmp_path):
+    """A dataset rebuilt since the VQ was trained has other statistics: dmd (and utt) still
+    normalise with the bundle's, keep them in the bundle, and the DMD starts at the codebook."""
+    out, _ = trained
+    shutil.copytree(out, tmp_path / "b", ignore=shutil.ignore_patterns("dmd*", "train"))
+    shutil.copytree(data, tmp_path / "d")
+    with np.load(Path(data) / "stats.npz") as z:
+        np.savez(tmp_path / "d" / "stats.npz", **{k: z[k] * 1.5 for k in z.files})
+    before = load_bundle(out).stats
+    T.train(opts("dmd", tmp_path / "d", tmp_path / "b", steps=1, warmup=1, lr=1e-12, val_every=0))
+    bundle = load_bundle(tmp_path / "b")
+    for k in ("motion_mean", "motion_std", "audio_mean", "audio_std"):
+        torch.testing.assert_close(bundle.stats[k], before[k], atol=0, rtol=0)
+    torch.testing.assert_close(bundle.dmd.tok_emb.weight, bundle.vq.quantizer.codebook, atol=1e-6, rtol=0)
 
 
 def test_trained_bundle_generates_from_text_and_audio(trained, minilm, tmp_path):

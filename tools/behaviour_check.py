@@ -5,9 +5,10 @@
 Each check contrasts two prompts written in phrasings outside the training templates
 and measures one physical quantity on the generated motion (several seeds each):
 limb (which wrist rises), direction (forward vs backward travel), speed (run vs walk),
-style (energy of an energetic vs a tired person). For music it renders songs at tempos
-and seeds not used in training and measures the motion's pace, joint speed and Beat Align
-Score, with the pipeline's beat sync and without it.
+style (energy of an energetic vs a tired person). For music it renders two songs, each
+at three tempos, with seeds not used in training, and measures the motion's pace, joint
+speed and Beat Align Score, with the pipeline's beat sync and without it, and how pace and
+speed scale with the tempo.
 """
 
 from __future__ import annotations
@@ -79,45 +80,82 @@ def run_text(pipe, samples: int, seconds: float = 4.0) -> dict:
     return out
 
 
+SWEEP_GENRES = ("backbeat_rock", "swing")
+SWEEP_BPM = (84.0, 112.0, 140.0)
+
+
+def tempo_slope(tempos, values) -> float:
+    """Least-squares slope of log(value) on log(tempo): 1 when the value grows in
+    proportion to the tempo, 0 when it ignores it."""
+    x, y = np.log(np.asarray(tempos, float)), np.log(np.maximum(np.asarray(values, float), 1e-9))
+    return float(np.polyfit(x, y, 1)[0])
+
+
 def run_music(pipe, samples: int, seconds: float = 12.0) -> dict:
-    """Per song: the Beat Align Score (and against as many beats at random times), the
-    motion's pace (60 / the median interval between its kinematic beats) and its mean joint
-    speed, with the beat sync and without (the model alone); plus the model's own pace over
-    all songs, the figure `beat_sync_bpm` in a model's config should hold."""
+    """One song per genre rendered at three tempos with the same seed (so only the tempo
+    changes), all outside the data build's seeds. Per song: the Beat Align Score (and
+    against as many beats at random times), the motion's pace (60 / the median interval
+    between its kinematic beats) and its mean joint speed, with the beat sync and without
+    (the model alone). Per genre and mode: how pace and joint speed scale with the tempo
+    (`tempo_slope`). And the model's own pace over all songs, the figure `beat_sync_bpm`
+    in a model's config should hold; and the pace slope the beat detector reports when the
+    model's own motion is only played faster or slower (`detector_slope`), the yardstick
+    for the pace slopes: the detector smooths over a fixed time, so it merges fast beats."""
     import soundfile as sf
 
     from ude_core.audio import features_from_file, music_beats
     from ude_core.music import motion_beat_times, natural_tempo, synthesize
 
-    out, own = {}, []
+    out, own, alone = {}, [], []
     with tempfile.TemporaryDirectory() as tmp:
-        for bpm in (84.0, 112.0, 140.0, 168.0):
-            song = synthesize(seconds, bpm=bpm, seed=90210 + int(bpm))  # seeds outside the data build's
-            path = Path(tmp) / f"song{bpm:g}.wav"
-            sf.write(path, song.samples, song.sample_rate)
-            beats = music_beats(features_from_file(path))
-            rand_beats = np.sort(np.random.default_rng(1).uniform(0, seconds * 60, len(beats)))
-            row = {"genre": song.genre, "music_beats": int(len(beats)),
-                   "tracked_bpm": round(float(natural_tempo(beats / 60.0) or 0.0), 1)}
-            for name, sync in (("beat_sync", True), ("model_alone", False)):
-                motions = pipe.generate([Segment("audio", path=str(path))],
-                                        Options(seed=5, samples=samples, beat_sync=sync))
-                bas, control, pace, speed = [], [], [], []
-                for m in motions:
-                    j = m.joints()
-                    bas.append(metrics.music_beat_align_score(j, m.fps, beats))
-                    control.append(metrics.music_beat_align_score(j, m.fps, rand_beats))
-                    pace.append(natural_tempo(motion_beat_times(m)) or 0.0)
-                    speed.append(np.linalg.norm(np.diff(j, axis=0), axis=-1).mean() * m.fps)
-                if not sync:
-                    own += pace
-                row[name] = {"bas": round(float(np.mean(bas)), 4),
-                             "bas_random_beats": round(float(np.mean(control)), 4),
-                             "pace_bpm": round(float(np.mean(pace)), 1),
-                             "joint_speed": round(float(np.mean(speed)), 3)}
-            out[f"{bpm:g}bpm"] = row
+        for gi, genre in enumerate(SWEEP_GENRES):
+            rows = {}
+            for bpm in SWEEP_BPM:
+                song = synthesize(seconds, bpm=bpm, genre=genre, seed=90210 + gi)  # seeds outside the build's
+                path = Path(tmp) / f"{genre}{bpm:g}.wav"
+                sf.write(path, song.samples, song.sample_rate)
+                beats = music_beats(features_from_file(path))
+                rand_beats = np.sort(np.random.default_rng(1).uniform(0, seconds * 60, len(beats)))
+                row = {"music_beats": int(len(beats)),
+                       "tracked_bpm": round(float(natural_tempo(beats / 60.0) or 0.0), 1)}
+                for name, sync in (("beat_sync", True), ("model_alone", False)):
+                    motions = pipe.generate([Segment("audio", path=str(path))],
+                                            Options(seed=5, samples=samples, beat_sync=sync))
+                    bas, control, pace, speed = [], [], [], []
+                    for m in motions:
+                        j = m.joints()
+                        bas.append(metrics.music_beat_align_score(j, m.fps, beats))
+                        control.append(metrics.music_beat_align_score(j, m.fps, rand_beats))
+                        pace.append(natural_tempo(motion_beat_times(m)) or 0.0)
+                        speed.append(np.linalg.norm(np.diff(j, axis=0), axis=-1).mean() * m.fps)
+                    if not sync:
+                        own += pace
+                        alone += motions
+                    row[name] = {"bas": round(float(np.mean(bas)), 4),
+                                 "bas_random_beats": round(float(np.mean(control)), 4),
+                                 "pace_bpm": round(float(np.mean(pace)), 1),
+                                 "joint_speed": round(float(np.mean(speed)), 3)}
+                rows[f"{bpm:g}bpm"] = row
+            tempos = [r["tracked_bpm"] for r in rows.values()]
+            rows["tempo_slope"] = {
+                name: {k: round(tempo_slope(tempos, [r[name][k] for r in rows.values()]), 2)
+                       for k in ("pace_bpm", "joint_speed")}
+                for name in ("beat_sync", "model_alone")}
+            out[genre] = rows
     out["model_pace_bpm"] = round(float(np.median(own)), 1)
+    out["detector_slope"] = round(detector_slope(alone), 2)
     return out
+
+
+def detector_slope(motions, factors=(0.75, 1.0, 1.33)) -> float:
+    """tempo_slope of the detected pace when the motions are only played back faster or
+    slower by `factors` (1 would be a detector that sees every beat at any speed)."""
+    from ude_core.music import EVAL_FPS, natural_tempo
+
+    paces = [np.mean([natural_tempo(metrics.motion_beats(
+        metrics.resample_joints(m.joints(), m.fps * f, EVAL_FPS)) / EVAL_FPS) or 0.0 for m in motions])
+        for f in factors]
+    return tempo_slope(factors, paces)
 
 
 def main(argv=None) -> int:

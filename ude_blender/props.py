@@ -62,8 +62,8 @@ class UDE_PG_scene(bpy.types.PropertyGroup):
                             default=1, min=1, max=16)
     decoder: EnumProperty(name="Decoder", items=[
         ("vq", "Fast", "The VQ decoder: fast and deterministic"),
-        ("dmd", "Diverse", "The diffusion decoder: slower, more varied")])
-    steps: IntProperty(name="Steps", description="Diffusion steps of the diverse decoder",
+        ("dmd", "Diffusion", "The diffusion decoder (DMD): slower, draws the motion's detail anew for each seed")])
+    steps: IntProperty(name="Steps", description="Diffusion steps of the diffusion decoder",
                        default=20, min=1, max=1000)
     start: EnumProperty(name="Start", description="Where a chain without sound strips starts", items=[
         ("SCENE", "Scene Start", "At the scene's start frame"),

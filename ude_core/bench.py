@@ -174,7 +174,7 @@ def _pipelines(opts: BenchOptions, tmp: Path) -> dict:
             raise UDEError("no model to benchmark: give --model or install the built-in one")
         pipe = UDEPipeline.load(path)
         note = f"{path.name}: trained weights"
-        if not pipe.bundle.has("dmd"):  # the shipped model has no DMD: time one of its size
+        if not pipe.bundle.has("dmd"):  # a model without a DMD: time one of its size
             pipe.bundle.modules["dmd"] = build_module("dmd", pipe.config).eval()
             note += ", random-weight DMD of its size"
         out["default"] = (pipe, note)
@@ -244,19 +244,19 @@ def bench_model(pipe, opts: BenchOptions, song30: Path, say) -> dict:
         dmd, diffusion = pipe.bundle.dmd, pipe.bundle.diffusion()
         shape = (1, n * cfg.downsample, cfg.frame_dim)
         gen = lambda: torch.Generator().manual_seed(0)  # noqa: E731
-        timed("dmd_ddpm1000_8s", lambda: diffusion.ddpm_sample(dmd.eps_fn(cached), shape, generator=gen()))
+        timed("dmd_ddpm1000_8s", lambda: diffusion.ddpm_sample(dmd.denoiser(cached), shape, generator=gen()))
         say(f"  VQ decode {r['vq_decode_8s']:.3f} s, DMD 1000 DDPM steps {r['dmd_ddpm1000_8s']:.2f} s")
         for steps in (50, 20, 10):  # (a quick run's tiny DMD has 50 steps in all)
             timed(f"dmd_ddim{steps}_8s",
-                  lambda: diffusion.ddim_sample(dmd.eps_fn(cached), shape, steps=steps, generator=gen()))
+                  lambda: diffusion.ddim_sample(dmd.denoiser(cached), shape, steps=steps, generator=gen()))
         # several samples: one batch through the sampler, against one sample after another
         three = cached.expand(3, -1)
         timed("dmd_ddim20_3_samples_batched",
-              lambda: diffusion.ddim_sample(dmd.eps_fn(three), (3,) + shape[1:], steps=20, generator=gen()))
+              lambda: diffusion.ddim_sample(dmd.denoiser(three), (3,) + shape[1:], steps=20, generator=gen()))
         r["dmd_ddim20_3_samples_one_by_one"] = round(3 * r["dmd_ddim20_8s"], 4)
         if opts.full or opts.quick:  # minutes, and 3 x the one-sample figure at most
             timed("dmd_ddpm1000_3_samples_batched",
-                  lambda: diffusion.ddpm_sample(dmd.eps_fn(three), (3,) + shape[1:], generator=gen()))
+                  lambda: diffusion.ddpm_sample(dmd.denoiser(three), (3,) + shape[1:], generator=gen()))
     say(f"  DDIM 50/20/10: {r['dmd_ddim50_8s']:.3f} / {r['dmd_ddim20_8s']:.3f} / {r['dmd_ddim10_8s']:.3f} s; "
         f"3 samples batched {r['dmd_ddim20_3_samples_batched']:.3f} s")
 

@@ -53,7 +53,7 @@ def build_module(name: str, config: UDEConfig) -> nn.Module:
         "vq": lambda: VQVAE(config.vq, config.frame_dim, config.downsample),
         "mate": lambda: MATE(config.mate, config.text_dim, config.audio_dim),
         "utt": lambda: UTT(config.utt, config.codebook_size, config.mate.width),
-        "dmd": lambda: DMD(config.dmd, config.frame_dim, config.codebook_size),
+        "dmd": lambda: DMD(config.dmd, config.frame_dim, config.codebook_size, config.downsample),
         "discriminator": lambda: Discriminator(config.utt, config.frame_dim, config.mate.width, config.downsample),
     }
     if name not in builders:

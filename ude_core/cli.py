@@ -138,7 +138,7 @@ def add_generate_arguments(g) -> None:
     g.add_argument("--job", help="a TOML job file with any list of segments")
     g.add_argument("--seed", type=int, help="random seed (default 0; overrides a job file's)")
     g.add_argument("--samples", type=int, help="number of different motions (default 1)")
-    g.add_argument("--decoder", choices=("vq", "dmd"), help="vq: fast (default); dmd: diffusion, diverse")
+    g.add_argument("--decoder", choices=("vq", "dmd"), help="vq: fast (default); dmd: the diffusion decoder, slower")
     g.add_argument("--audio-hop", type=int, metavar="TOKENS",
                    help="tokens the music window slides per step (default: the model's; 1 = the "
                         "paper's token-by-token window, slowest)")

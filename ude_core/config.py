@@ -91,6 +91,9 @@ class DMDConfig:
     beta_end: float = 0.02
     sampler: str = "ddim"      # inference default; the paper samples all steps with DDPM
     sample_steps: int = 20
+    prediction: str = "epsilon"  # what the network predicts: "epsilon" (the paper), "sample" (x0) or "v"
+    frame_condition: bool = False  # also add each token's encoding to its frames (the paper: pooled only)
+    vel_weight: float = 0.0    # velocity term on the predicted x0 (not in the paper; against jitter)
 
 
 @dataclass
@@ -162,6 +165,8 @@ class UDEConfig:
         need(20 <= self.beat_sync_bpm <= 300, "beat_sync_bpm must be between 20 and 300")
         need(self.dmd.schedule in ("linear", "cosine"), f"unknown diffusion schedule {self.dmd.schedule!r}")
         need(self.dmd.sampler in ("ddpm", "ddim"), f"unknown sampler {self.dmd.sampler!r}")
+        need(self.dmd.prediction in ("epsilon", "sample", "v"),
+             f"unknown dmd.prediction {self.dmd.prediction!r} (epsilon, sample or v)")
         need(0 < self.dmd.sample_steps <= self.dmd.num_steps, "dmd.sample_steps must be in 1..num_steps")
 
     # JSON ----------------------------------------------------------------------------
@@ -216,7 +221,8 @@ def paper_config(text_dim: int = 512, text_encoder: str = "clip-vit-b32") -> UDE
 def default_config(frame_dim: int = 147, text_dim: int = 384, text_encoder: str = "minilm-l6-v2") -> UDEConfig:
     """The shipped CPU-sized model (see the module docstring for the sizing)."""
     return UDEConfig(name="default", frame_dim=frame_dim, text_dim=text_dim, text_encoder=text_encoder,
-                     utt=UTTConfig(aligned_audio=True))
+                     utt=UTTConfig(aligned_audio=True),
+                     dmd=DMDConfig(prediction="sample", frame_condition=True, vel_weight=0.5))
 
 
 def config_by_name(name: str) -> UDEConfig:

@@ -76,7 +76,7 @@ class Options:
 
     seed: int = 0
     samples: int = 1
-    decoder: str = "vq"  # "vq" (fast, deterministic) or "dmd" (diffusion, diverse)
+    decoder: str = "vq"  # "vq" (fast, deterministic) or "dmd" (diffusion, seeded)
     steps: int | None = None  # diffusion steps (DDIM below the model's 1000; all = DDPM); None: the model's
     temperature: float = 1.0
     top_k: int | None = None

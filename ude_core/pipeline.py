@@ -283,8 +283,8 @@ class UDEPipeline:
             # no steps asked for: the model's own sampler; all steps asked for: full DDPM
             steps = o.steps or self.config.dmd.sample_steps
             if steps >= diffusion.num_steps or (o.steps is None and self.config.dmd.sampler == "ddpm"):
-                return diffusion.ddpm_sample(dmd.eps_fn(tokens), shape, **common)
-            return diffusion.ddim_sample(dmd.eps_fn(tokens), shape, steps=steps, **common)
+                return diffusion.ddpm_sample(dmd.denoiser(tokens), shape, **common)
+            return diffusion.ddim_sample(dmd.denoiser(tokens), shape, steps=steps, **common)
 
     # --- the whole job ------------------------------------------------------------------
     def generate(self, segments: Sequence[Segment], options: Options | None = None,

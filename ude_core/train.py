@@ -8,7 +8,9 @@ Stages, in order (utt and dmd need the trained VQ of the same bundle):
        (12 audio frames per token), then, after a warm-up, with the conditional PatchGAN
        discriminator: straight-through Gumbel-softmax of the logits -> VQ.decode_soft ->
        discriminator(motion, global embedding), weight config.utt.adv_weight.
-- dmd: the diffusion decoder on (tokens, frames) windows, epsilon MSE.
+- dmd: the diffusion decoder on (tokens, frames) windows, MSE on epsilon, x0 or v (the
+       config's dmd.prediction) plus dmd.vel_weight times the velocity term; its token
+       embedding starts at the VQ's codebook.
 
 Files under --out (a bundle, bundle.py's format, plus training state):
 
@@ -134,14 +136,33 @@ def _digest(h, path: Path) -> None:
             h.update(chunk)
 
 
-def dataset_key(root: Path) -> str:
-    """Changes whenever the dataset's clips or statistics (hence its frames) change."""
+def dataset_key(root: Path, stats: dict) -> str:
+    """Changes whenever the dataset's clips or the statistics its frames are normalised
+    with (`stats`, those in use) change."""
     h = hashlib.sha256()
-    for name in ("clips.json", "stats.npz"):
-        _digest(h, root / name)
+    _digest(h, root / "clips.json")
+    for k in sorted(stats):
+        h.update(k.encode() + np.ascontiguousarray(stats[k], np.float32).tobytes())
     for name in ("motion.npy", "audio.npy"):
         h.update(f"{name}:{(root / name).stat().st_size if (root / name).exists() else -1};".encode())
     return h.hexdigest()[:16]
+
+
+def _use_bundle_stats(ds, out: Path) -> None:
+    """The utt and dmd stages normalise with the bundle's statistics, those its VQ was
+    trained with, even when the dataset was rebuilt since (a rebuild with more music
+    shifts them): otherwise the VQ would tokenise frames it never saw, and the bundle's
+    statistics would be replaced under its other modules at export."""
+    from .bundle import _read_safetensors
+
+    file = out / "stats.safetensors"
+    if not file.is_file():
+        return
+    own = {k: v.numpy() for k, v in _read_safetensors(file).items() if k in ds.stats}
+    for k, v in own.items():
+        if v.shape != ds.stats[k].shape:
+            raise UDEError(f"{file}: {k} has {v.shape[0]} values but dataset {ds.root} has {ds.stats[k].shape[0]}")
+    ds.stats = {**ds.stats, **own}
 
 
 def weights_key(path: Path) -> str:
@@ -836,6 +857,7 @@ class _DMDStage:
         self.diffusion = GaussianDiffusion.from_config(run.cfg.dmd)
         torch.manual_seed(run.opts.seed)
         self.dmd = build_module("dmd", run.cfg).to(run.dist.device).train()
+        _embed_codebook(self.dmd, run.out / "vq.safetensors")
         self.model = run.dist.wrap(self.dmd)
         self.modules = {"dmd": self.dmd}
         self.optimizers = {"dmd": _optimizer(self.dmd, run.lr, run.opts.weight_decay)}
@@ -859,7 +881,8 @@ class _DMDStage:
     def train_step(self, step: int, fresh_start: bool) -> dict:
         run = self.run
         tokens, x0, mask = self.batch(_pick_rows(self.tok, self.train_clips, run.opts.batch, run.rng))
-        loss = self.diffusion.training_loss(lambda x_t, t: self.model(x_t, t, tokens), x0, mask)
+        loss = self.diffusion.training_loss(lambda x_t, t: self.model(x_t, t, tokens), x0, mask,
+                                            vel_weight=run.cfg.dmd.vel_weight)
         _step(loss, self.dmd, self.optimizers["dmd"], run.opts.grad_clip)
         return {"loss": loss}
 
@@ -877,13 +900,26 @@ class _DMDStage:
             for i in range(0, len(rows), run.opts.batch):
                 tokens, x0, mask = self.batch(rows[i:i + run.opts.batch])
                 loss = self.diffusion.training_loss(lambda x_t, t: self.dmd(x_t, t, tokens), x0, mask,
-                                                    generator=gen)
+                                                    generator=gen, vel_weight=run.cfg.dmd.vel_weight)
                 total, count = total + float(loss) * len(tokens), count + len(tokens)
         self.dmd.train()
         return {"val_loss": total / count}
 
     def export(self) -> dict:
         return {"dmd": self.dmd}
+
+
+def _embed_codebook(dmd, vq_file: Path) -> None:
+    """Start the DMD's token embedding at the VQ's code vectors when the widths match: the
+    tokens' meaning is then there from step one (a resumed run loads its own weights after)."""
+    import torch
+
+    from .bundle import _read_safetensors
+
+    codes = _read_safetensors(vq_file).get("quantizer.codebook")
+    if codes is not None and codes.shape == dmd.tok_emb.weight.shape:
+        with torch.no_grad():
+            dmd.tok_emb.weight.copy_(codes)
 
 
 # --- checkpoints and the log --------------------------------------------------------------
@@ -1052,6 +1088,7 @@ def train(opts: TrainOptions) -> dict:
             raise UDEError(f"stage {opts.stage} needs the trained VQ in {out} (no vq.safetensors there): "
                            f"run `ude train vq --data {opts.data} --out {out}` first")
         vq_key = weights_key(out / "vq.safetensors")
+        _use_bundle_stats(ds, out)
 
     dist = _Dist(opts.device)
     stage_dir = out / "train" / opts.stage
@@ -1064,7 +1101,7 @@ def train(opts: TrainOptions) -> dict:
     dist.barrier()
     window = opts.window or (VQ_WINDOW if opts.stage == "vq" else cfg.window_frames)
     run = _Run(opts, dist, ds, cfg, out, stage_dir, window, opts.lr or STAGE_LR[opts.stage],
-               np.random.default_rng((opts.seed, dist.rank)), dataset_key(Path(opts.data)))
+               np.random.default_rng((opts.seed, dist.rank)), dataset_key(Path(opts.data), ds.stats))
     card = _card(run)
     st = (_VQStage(run) if opts.stage == "vq" else _UTTStage(run, vq_key) if opts.stage == "utt"
           else _DMDStage(run, vq_key))
