@@ -286,9 +286,9 @@ def test_velocity_term_penalises_jitter_not_an_offset():
                                              "dmd": {**default_config().to_dict()["dmd"], "prediction": "x0"}})
 
 
-def frame_dmd():
+def frame_dmd(prediction="sample"):
     cfg = DMDConfig(width=32, heads=2, ff=64, enc_layers=1, dec_layers=2, dropout=0.0, num_steps=100,
-                    prediction="v", frame_condition=True)
+                    prediction=prediction, frame_condition=True)
     return DMD(cfg, D, K, frames_per_token=4)
 
 
@@ -306,19 +306,21 @@ def test_frame_condition_puts_each_token_under_its_frames():
     assert tiny_dmd().condition(tokens).per_token is None  # the paper's DMD: the pooled vector only
 
 
-def test_tiny_v_dmd_with_frame_condition_decodes_its_tokens():
+@pytest.mark.parametrize("prediction,vel_weight", [("sample", 0.5), ("v", 0.0)])
+def test_tiny_dmd_with_frame_condition_decodes_its_tokens(prediction, vel_weight):
     """Two clips, each its own token sequence: after 300 steps (~3 s) DDIM at 10 steps gives
     back the clip its tokens name, nearer to it than to the other clip."""
     torch.manual_seed(0)
-    dmd = frame_dmd()
-    diff = GaussianDiffusion(100, beta_end=0.2, prediction="v")  # x_T is pure noise after 100 steps
+    dmd = frame_dmd(prediction)
+    diff = GaussianDiffusion(100, beta_end=0.2, prediction=prediction)  # x_T is pure noise after 100 steps
     t_ = torch.linspace(0, 1, 32)
     clips = torch.stack([torch.stack([torch.sin(2 * math.pi * (k + 1) * t_ + j) for j in range(D)], -1)
                          for k in range(2)])
     tokens = torch.stack([torch.arange(8), torch.arange(8, 16)])
     opt = torch.optim.Adam(dmd.parameters(), 2e-3)
     for _ in range(300):
-        loss = diff.training_loss(lambda x, t: dmd(x, t, tokens.repeat(8, 1)), clips.repeat(8, 1, 1))
+        loss = diff.training_loss(lambda x, t: dmd(x, t, tokens.repeat(8, 1)), clips.repeat(8, 1, 1),
+                                  vel_weight=vel_weight)
         opt.zero_grad()
         loss.backward()
         opt.step()
