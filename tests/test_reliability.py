@@ -6,6 +6,7 @@ a stand-in with the real prompt cleaning (the real encoders are tested in test_t
 
 from __future__ import annotations
 
+import os
 import pickle
 import warnings
 
@@ -376,6 +377,23 @@ def test_a_write_that_fails_half_way_leaves_the_old_file(tmp_path, monkeypatch):
             tmp.write_bytes(b"new")
             raise RuntimeError("interrupted")
     assert out.read_bytes() == b"old" and [p.name for p in tmp_path.iterdir()] == ["motion.npz"]
+
+
+def test_atomic_output_gives_the_permissions_open_would(tmp_path):
+    """Not mkstemp's 0600: a new file gets 0666 less the umask, a replaced one keeps its own."""
+    umask = os.umask(0o027)
+    try:
+        with atomic_output(tmp_path / "new.npz") as tmp:
+            tmp.write_bytes(b"x")
+    finally:
+        os.umask(umask)
+    assert (tmp_path / "new.npz").stat().st_mode & 0o777 == 0o640
+    old = tmp_path / "old.npz"
+    old.write_bytes(b"old")
+    old.chmod(0o604)
+    with atomic_output(old) as tmp:
+        tmp.write_bytes(b"new")
+    assert old.read_bytes() == b"new" and old.stat().st_mode & 0o777 == 0o604
 
 
 def test_a_failing_second_job_keeps_the_first_jobs_file_and_the_old_second(model, tmp_path, capsys, words):

@@ -29,7 +29,9 @@ def atomic_output(path: str | os.PathLike) -> Iterator[Path]:
     """Yield a temporary path beside `path`; move it into place only on success.
 
     A failed or interrupted write leaves any existing file at `path` untouched and
-    no partial file behind.
+    no partial file behind. The file gets the permissions a plain open() would give
+    (an existing file's own, else 0666 less the umask), not mkstemp's private 0600,
+    so that others on a render farm can read what a job wrote.
     """
     path = Path(path)
     if not path.parent.exists():
@@ -39,9 +41,20 @@ def atomic_output(path: str | os.PathLike) -> Iterator[Path]:
     tmp_path = Path(tmp)
     try:
         yield tmp_path
+        if tmp_path.exists():
+            os.chmod(tmp_path, _mode_for(path))
         os.replace(tmp_path, path)
     finally:
         tmp_path.unlink(missing_ok=True)
+
+
+def _mode_for(path: Path) -> int:
+    try:
+        return path.stat().st_mode & 0o7777
+    except OSError:
+        umask = os.umask(0o022)  # reading the umask means setting it; put it straight back
+        os.umask(umask)
+        return 0o666 & ~umask
 
 
 @contextlib.contextmanager
