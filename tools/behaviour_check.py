@@ -59,11 +59,12 @@ def energy(m) -> float:
     return float(np.linalg.norm(np.diff(j, axis=0), axis=2).mean() * m.fps)
 
 
-def run_text(pipe, samples: int, seconds: float = 4.0) -> dict:
+def run_text(pipe, samples: int, seconds: float = 4.0, decoder: str = "vq") -> dict:
     out = {}
     for name, (a, b) in CONTRASTS.items():
-        ma = pipe.generate([Segment("text", prompt=a, seconds=seconds)], Options(seed=11, samples=samples))
-        mb = pipe.generate([Segment("text", prompt=b, seconds=seconds)], Options(seed=11, samples=samples))
+        opts = Options(seed=11, samples=samples, decoder=decoder)
+        ma = pipe.generate([Segment("text", prompt=a, seconds=seconds)], opts)
+        mb = pipe.generate([Segment("text", prompt=b, seconds=seconds)], opts)
         if name.startswith("limb"):
             # left arm up: left wrist rises more than the right
             ok_a = [l > r for l, r in map(wrist_rise, ma)]
@@ -164,10 +165,15 @@ def main(argv=None) -> int:
     p.add_argument("--samples", type=int, default=8)
     p.add_argument("--json")
     p.add_argument("--music-only", action="store_true", help="skip the text checks")
+    p.add_argument("--text-only", action="store_true", help="skip the music checks")
+    p.add_argument("--decoder", choices=("vq", "dmd"), default="vq", help="decoder for the text checks")
     a = p.parse_args(argv)
     pipe = UDEPipeline.load(a.model)
-    result = {"music": run_music(pipe, a.samples)} if a.music_only else \
-        {"text": run_text(pipe, a.samples), "music": run_music(pipe, a.samples)}
+    result = {}
+    if not a.music_only:
+        result["text"] = run_text(pipe, a.samples, decoder=a.decoder)
+    if not a.text_only:
+        result["music"] = run_music(pipe, a.samples)
     text = json.dumps(result, indent=2)
     print(text)
     if a.json:
