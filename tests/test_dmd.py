@@ -299,11 +299,11 @@ def test_frame_condition_puts_each_token_under_its_frames():
     x, t = torch.randn(3, 24, D), torch.tensor([1, 50, 99])
     with torch.no_grad():
         cond = dmd.condition(tokens)
-        assert cond.per_token.shape == (1, 6, 32) and cond.pooled.shape == (1, 32)
+        assert cond.per_frame.shape == (1, 24, 32) and cond.pooled.shape == (1, 32)
         assert torch.allclose(dmd.denoiser(tokens)(x, t), dmd(x, t, tokens.expand(3, -1)), atol=1e-5)
         with pytest.raises(UDEError, match="6 tokens cover 24 frames, not 20"):
             dmd(x[:, :20], t, tokens)
-    assert tiny_dmd().condition(tokens).per_token is None  # the paper's DMD: the pooled vector only
+    assert tiny_dmd().condition(tokens).per_frame is None  # the paper's DMD: the pooled vector only
 
 
 @pytest.mark.parametrize("prediction,vel_weight", [("sample", 0.5), ("v", 0.0)])

@@ -5,14 +5,14 @@ time: one condition vector per token sequence. Diffusion transformer decoder: th
 condition plus the timestep embedding form one token prepended to the projected noisy
 frames (+ positions); the transformer's frame outputs are the prediction.
 
-The network outputs what the config's `prediction` says (epsilon as in the paper, or x0):
-`GaussianDiffusion` built from the same config knows which.
+The network outputs what the config's `prediction` says (epsilon as in the paper, x0 or
+v): `GaussianDiffusion` built from the same config knows which.
 
 `frame_condition` (not in the paper; the default config) also adds each token's encoder
-output to the frames that token covers (interpolated linearly between token centres). The pooled vector alone has to describe a whole
-8 s clip, which a network learns only from far more data and steps than two CPU cores
-give; with the tokens under their frames it learns where each movement goes at once,
-and the diffusion supplies the detail and the variety.
+output to the frames that token covers, interpolated linearly between token centres (a
+step every token would be a step in the motion). The pooled vector alone has to describe
+a whole 8 s clip, which a network learns only from far more data and steps than two CPU
+cores give; with the tokens under their frames it learns where each movement goes at once.
 
 The condition is computed once per token sequence and reused at every reverse step:
 `denoiser(tokens)` returns a closure for `GaussianDiffusion`'s samplers. Positions are
@@ -49,7 +49,7 @@ def encoder(cfg: DMDConfig, layers: int) -> nn.TransformerEncoder:
 
 class Condition(NamedTuple):
     pooled: torch.Tensor            # (B, d): the paper's one vector per token sequence
-    per_token: torch.Tensor | None  # (B, N, d) when frame_condition, else None
+    per_frame: torch.Tensor | None  # (B, N * frames_per_token, d) when frame_condition, else None
 
 
 class DMD(nn.Module):
@@ -74,7 +74,11 @@ class DMD(nn.Module):
             raise UDEError(f"motion token out of range 0..{self.codebook_size - 1}")
         pos = torch.arange(tokens.shape[1], device=tokens.device)
         h = self.token_ln(self.token_encoder(self.tok_emb(tokens) + sinusoid(pos, self.cfg.width)))
-        return Condition(h.max(dim=1).values, h if self.cfg.frame_condition else None)
+        if not self.cfg.frame_condition:
+            return Condition(h.max(dim=1).values, None)
+        under = nn.functional.interpolate(h.transpose(1, 2), scale_factor=self.frames_per_token,
+                                          mode="linear", align_corners=False).transpose(1, 2)
+        return Condition(h.max(dim=1).values, under)
 
     def denoise(self, x_t: torch.Tensor, t: torch.Tensor, cond: Condition) -> torch.Tensor:
         """Noisy frames (B, T, D), steps (B,), condition of batch B or 1 -> eps or x0 (B, T, D)."""
@@ -84,14 +88,11 @@ class DMD(nn.Module):
         head = (self.time_mlp(sinusoid(t, self.cfg.width)) + cond.pooled.expand(b, -1))[:, None]
         pos = torch.arange(length, device=x_t.device)
         frames = self.frame_in(x_t) + sinusoid(pos, self.cfg.width)
-        if cond.per_token is not None:
-            if cond.per_token.shape[1] * self.frames_per_token != length:
-                raise UDEError(f"DMD: {cond.per_token.shape[1]} tokens cover "
-                               f"{cond.per_token.shape[1] * self.frames_per_token} frames, not {length}")
-            # linear in time, not repeated: a step every token would be a step in the motion
-            under = nn.functional.interpolate(cond.per_token.transpose(1, 2), scale_factor=self.frames_per_token,
-                                              mode="linear", align_corners=False).transpose(1, 2)
-            frames = frames + under.expand(b, -1, -1)
+        if cond.per_frame is not None:
+            if cond.per_frame.shape[1] != length:
+                raise UDEError(f"DMD: {cond.per_frame.shape[1] // self.frames_per_token} tokens cover "
+                               f"{cond.per_frame.shape[1]} frames, not {length}")
+            frames = frames + cond.per_frame.expand(b, -1, -1)
         h = self.decoder(torch.cat([head, frames], dim=1))
         return self.out(h[:, 1:])
 
