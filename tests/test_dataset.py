@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from ude_core import features, rotations as rot
-from ude_core.dataset import Clip, MotionDataset, face_forward
+from ude_core.dataset import Clip, MotionDataset, face_forward, stratum_weights
 from ude_core.errors import UDEError
 from ude_core.motion import Motion
 
@@ -45,3 +45,41 @@ def test_sample_crops_whole_tokens_and_normalises(tmp_path):
     assert (short.lengths == 88).all() and not short.motion[:, 88:].any()
     with pytest.raises(UDEError, match="shorter than one motion token"):
         ds.sample(ds.clips[1:], 1, 64, np.random.default_rng(0))
+
+
+def test_stratum_weights_lift_rare_kinds():
+    def clip(i, stratum):
+        return Clip(f"c{i}", "bandai", "train", ["x"], 0, 8, tags={"stratum": stratum} if stratum else {})
+
+    clips = [clip(i, "run") for i in range(9)] + [clip(9, "walk-back")]
+    assert stratum_weights(clips, 0.0) is None  # uniform
+    p = stratum_weights(clips, 1.0)
+    assert p.sum() == pytest.approx(1.0)
+    assert p[9] == pytest.approx(0.5) and p[:9].sum() == pytest.approx(0.5)  # each kind half
+    p = stratum_weights(clips, 0.5)
+    assert p[9] / p[0] == pytest.approx(3.0)  # 9 ** 0.5
+    # clips without a stratum fall back to their source
+    mixed = [clip(0, None), clip(1, None), Clip("h", "humanml3d", "train", ["x"], 0, 8)]
+    assert stratum_weights(mixed, 1.0)[2] == pytest.approx(0.5)
+    with pytest.raises(UDEError, match="balance"):
+        stratum_weights(clips, -1.0)
+
+
+def test_pick_rows_draws_by_weight():
+    from ude_core.train import _pick_rows
+
+    class Tok:  # two clips with one cached window each
+        def rows(self, clip):
+            return np.array([clip])
+
+    rng = np.random.default_rng(0)
+    assert set(_pick_rows(Tok(), [0, 1], 200, rng, np.array([1.0, 0.0]))) == {0}
+    picks = _pick_rows(Tok(), [0, 1], 4000, rng, np.array([0.8, 0.2]))
+    assert np.mean(np.array(picks) == 1) == pytest.approx(0.2, abs=0.03)
+
+
+def test_sample_draws_clips_by_weight(tmp_path):
+    clips = [Clip(f"c{i}", "bandai", "train", [f"text {i}"], i * 8, 8) for i in range(2)]
+    ds = MotionDataset.save(tmp_path, clips, np.zeros((16, 147), np.float32), None)
+    b = ds.sample(ds.split("train"), 64, 8, np.random.default_rng(0), p=np.array([0.0, 1.0]))
+    assert set(b.texts) == {"text 1"}

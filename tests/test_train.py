@@ -105,7 +105,8 @@ def trained(tmp_path_factory, data, config_file, minilm):
     out = tmp_path_factory.mktemp("model") / "bundle"
     results = {
         "vq": T.train(opts("vq", data, out, config=str(config_file), steps=8)),
-        "utt": T.train(opts("utt", data, out, steps=8, adv_start=4, audio_ratio=0.5, text_encoder=minilm)),
+        "utt": T.train(opts("utt", data, out, steps=8, adv_start=4, audio_ratio=0.5, balance=0.5,
+                            text_encoder=minilm)),
         "dmd": T.train(opts("dmd", data, out, steps=6)),
     }
     return out, results
@@ -350,3 +351,22 @@ def test_init_starts_a_fresh_stage_from_another_bundles_weights(trained, data, m
     init_bundle(tmp_path / "other", other, modules=("mate", "utt"))
     with pytest.raises(UDEError, match="does not fit"):
         T.train(opts("utt", data, tmp_path / "ft", init=str(tmp_path / "other"), fresh=True, **kw))
+
+
+def test_vq_fine_tune_keeps_the_codebook_and_the_statistics(trained, data, config_file, tmp_path):
+    """--init for the VQ: no dead-code restart after the first batch (a trained codebook's
+    codes mostly go unused in one batch) and the init bundle's normalisation."""
+    from safetensors.torch import load_file
+
+    out, _ = trained
+    shutil.copytree(data, tmp_path / "d")
+    with np.load(Path(data) / "stats.npz") as z:
+        np.savez(tmp_path / "d" / "stats.npz", **{k: z[k] * 1.5 for k in z.files})
+    r = T.train(opts("vq", tmp_path / "d", tmp_path / "ft", config=str(config_file), init=str(out), steps=1,
+                     warmup=1, lr=1e-12, val_every=0, restart_every=0))
+    assert r["finished"]
+    before, after = load_file(str(out / "vq.safetensors")), load_file(str(tmp_path / "ft/vq.safetensors"))
+    torch.testing.assert_close(after["quantizer.codebook"], before["quantizer.codebook"], atol=1e-6, rtol=0)
+    want, got = load_bundle(out).stats, load_bundle(tmp_path / "ft").stats
+    for k in ("motion_mean", "motion_std"):
+        torch.testing.assert_close(got[k], want[k], atol=0, rtol=0)

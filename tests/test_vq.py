@@ -131,3 +131,18 @@ def test_tiny_vq_overfits_two_clips():
     with torch.no_grad():
         final = torch.nn.functional.mse_loss(vq.decode(vq.encode(x)), x).item()
     assert final < first / 100, (first, final)
+
+
+def test_root_weight_scales_the_root_channels_only():
+    torch.manual_seed(0)
+    plain, heavy = tiny_vq(), tiny_vq(root_weight=10.0)
+    heavy.load_state_dict(plain.state_dict())  # the weights are not part of the state
+    assert set(plain.state_dict()) == set(heavy.state_dict())
+    x = clips()
+    with torch.no_grad():
+        recon, lp, _ = plain(x)
+        _, lh, _ = heavy(x)
+    err = (recon - x) ** 2
+    root, rest = err[..., :3].sum(-1).mean(), err[..., 3:].sum(-1).mean()
+    assert float(lp["rec"]) == pytest.approx(float((root + rest) / D), rel=1e-5)
+    assert float(lh["rec"]) == pytest.approx(float((10 * root + rest) / D), rel=1e-5)

@@ -1,6 +1,7 @@
 """Does the model follow the prompt and the music? Figures on inputs it never saw.
 
     python tools/behaviour_check.py [--model DIR] [--samples 8] [--json OUT] [--music-only]
+                                    [--text-only] [--decoder vq|dmd] [--data DATASET]
 
 Each check contrasts two prompts written in phrasings outside the training templates
 and measures one physical quantity on the generated motion (several seeds each):
@@ -8,7 +9,9 @@ limb (which wrist rises), direction (forward vs backward travel), speed (run vs 
 style (energy of an energetic vs a tired person). For music it renders two songs, each
 at three tempos, with seeds not used in training, and measures the motion's pace, joint
 speed and Beat Align Score, with the pipeline's beat sync and without it, and how pace and
-speed scale with the tempo.
+speed scale with the tempo. With --data it also sends real walking, running and walking
+backwards through the VQ alone (can the tokens hold the direction?) and scores the data's
+own music pairs with the pace test (what a motion that follows the tempo reaches).
 """
 
 from __future__ import annotations
@@ -92,12 +95,72 @@ def tempo_slope(tempos, values) -> float:
     return float(np.polyfit(x, y, 1)[0])
 
 
+ON_TEMPO = 0.08  # relative pace error still called on the tempo
+RATIOS = (0.5, 1.0, 2.0)  # motion beats per music beat a dancer may choose
+
+
+def on_tempo(pace: float | None, bpm: float) -> bool:
+    """Whether a pace is within ON_TEMPO of the music's tempo, its half or its double."""
+    return pace is not None and min(abs(np.log(pace / (bpm * r))) for r in RATIOS) < np.log1p(ON_TEMPO)
+
+
+def reference_on_tempo(data: str, clips: int = 300, seconds: float = 12.0) -> dict:
+    """`on_tempo` on the data's real music pairs (train split): the share a motion that
+    follows the tempo reaches with this beat detector, and the share for the same motion
+    against another pair's tempo (chance)."""
+    from ude_core.dataset import MotionDataset
+    from ude_core.features import decode
+    from ude_core.music import motion_beat_times, natural_tempo
+
+    ds = MotionDataset.load(data)
+    pairs = ds.split("train", audio=True)
+    rng = np.random.default_rng(0)
+    picks = [pairs[i] for i in rng.choice(len(pairs), min(clips, len(pairs)), replace=False)]
+    wrong = np.roll([c.bpm for c in picks], 1)
+    paces = [natural_tempo(motion_beat_times(decode(ds.clip_features(c)[:int(seconds * 20)], ds.frame_repr)))
+             for c in picks]
+    return {"pairs": len(picks),
+            "ground_truth": round(float(np.mean([on_tempo(p, c.bpm) for p, c in zip(paces, picks)])), 3),
+            "wrong_music": round(float(np.mean([on_tempo(p, b) for p, b in zip(paces, wrong)])), 3)}
+
+
+def run_round_trip(pipe, data: str, kinds=("walk-back", "walk", "run"), seconds: float = 4.0) -> dict:
+    """Can the tokens hold a direction at all? Real windows of each kind of travel (first
+    `seconds` of each clip, turned to face +Z) through the VQ's encoder and decoder:
+    mean forward travel of the real and the reconstructed motion, per split."""
+    import torch
+
+    from ude_core.dataset import MotionDataset, face_forward
+    from ude_core.features import decode
+
+    ds = MotionDataset.load(data)
+    mean = pipe._stat("motion_mean", ds.motion.shape[1]).numpy()
+    std = pipe._stat("motion_std", ds.motion.shape[1]).numpy()
+    n = int(seconds * pipe.config.fps) // pipe.config.downsample * pipe.config.downsample
+    out = {}
+    for kind in kinds:
+        for split in ("train", "test"):
+            windows = [face_forward(ds.clip_features(c)[:n], ds.frame_repr) for c in ds.split(split)
+                       if c.tags.get("content") == kind and c.length >= n]
+            if not windows:
+                continue
+            x = torch.from_numpy((np.stack(windows) - mean) / std).float()
+            with torch.no_grad():
+                rec = pipe.bundle.vq.decode(pipe.bundle.vq.encode(x)).numpy() * std + mean
+            travel = [forward_travel(decode(w, ds.frame_repr)) for w in (*windows, *rec)]
+            out[f"{kind}/{split}"] = {"windows": len(windows),
+                                      "real_m": round(float(np.mean(travel[:len(windows)])), 2),
+                                      "vq_m": round(float(np.mean(travel[len(windows):])), 2)}
+    return out
+
+
 def run_music(pipe, samples: int, seconds: float = 12.0) -> dict:
     """One song per genre rendered at three tempos with the same seed (so only the tempo
     changes), all outside the data build's seeds. Per song: the Beat Align Score (and
     against as many beats at random times), the motion's pace (60 / the median interval
-    between its kinematic beats) and its mean joint speed, with the beat sync and without
-    (the model alone). Per genre and mode: how pace and joint speed scale with the tempo
+    between its kinematic beats), whether that pace is on the tempo (`on_tempo`: within 8 %
+    of the tempo, its half or its double) and its mean joint speed, with the beat sync and
+    without (the model alone). Per genre and mode: how pace and joint speed scale with the tempo
     (`tempo_slope`). And the model's own pace over all songs, the figure `beat_sync_bpm`
     in a model's config should hold; and the pace slope the beat detector reports when the
     model's own motion is only played faster or slower (`detector_slope`), the yardstick
@@ -135,6 +198,8 @@ def run_music(pipe, samples: int, seconds: float = 12.0) -> dict:
                     row[name] = {"bas": round(float(np.mean(bas)), 4),
                                  "bas_random_beats": round(float(np.mean(control)), 4),
                                  "pace_bpm": round(float(np.mean(pace)), 1),
+                                 "on_tempo": round(float(np.mean([on_tempo(p or None, row["tracked_bpm"])
+                                                                  for p in pace])), 3),
                                  "joint_speed": round(float(np.mean(speed)), 3)}
                 rows[f"{bpm:g}bpm"] = row
             tempos = [r["tracked_bpm"] for r in rows.values()]
@@ -167,13 +232,19 @@ def main(argv=None) -> int:
     p.add_argument("--music-only", action="store_true", help="skip the text checks")
     p.add_argument("--text-only", action="store_true", help="skip the music checks")
     p.add_argument("--decoder", choices=("vq", "dmd"), default="vq", help="decoder for the text checks")
+    p.add_argument("--data", help="dataset folder: also the VQ round trip of real travel and on_tempo "
+                                  "on its real music pairs")
     a = p.parse_args(argv)
     pipe = UDEPipeline.load(a.model)
     result = {}
     if not a.music_only:
         result["text"] = run_text(pipe, a.samples, decoder=a.decoder)
+        if a.data:
+            result["text"]["vq_round_trip"] = run_round_trip(pipe, a.data)
     if not a.text_only:
         result["music"] = run_music(pipe, a.samples)
+        if a.data:
+            result["music"]["on_tempo_reference"] = reference_on_tempo(a.data)
     text = json.dumps(result, indent=2)
     print(text)
     if a.json:

@@ -42,6 +42,7 @@ class VQConfig:
     dec_ff: int = 512
     beta: float = 1.0          # commitment weight (paper and release: 1)
     vel_weight: float = 0.5    # velocity reconstruction term; not in the paper, reduces jitter
+    root_weight: float = 1.0   # weight of the first 3 channels (the root) in both terms; see vq.py
     restart_pool: int = 4096   # recent encoder outputs kept to revive dead codes
     dropout: float = 0.0
 

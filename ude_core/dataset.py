@@ -138,11 +138,14 @@ class MotionDataset:
             raise UDEError(f"clip {clip.name} has no music")
         return np.asarray(self.audio[clip.audio_start:clip.audio_start + clip.length * AUDIO_PER_FRAME])
 
-    def sample(self, clips: list[Clip], batch: int, frames: int, rng: np.random.Generator) -> Batch:
-        """Random windows of at most `frames` frames (whole tokens), one text per clip."""
+    def sample(self, clips: list[Clip], batch: int, frames: int, rng: np.random.Generator,
+               p: np.ndarray | None = None) -> Batch:
+        """Random windows of at most `frames` frames (whole tokens), one text per clip;
+        clips drawn uniformly or with probabilities p (`stratum_weights`)."""
         if not clips:
             raise UDEError("no clips to sample from")
-        picks = [clips[i] for i in rng.integers(0, len(clips), batch)]
+        draw = rng.integers(0, len(clips), batch) if p is None else rng.choice(len(clips), batch, p=p)
+        picks = [clips[i] for i in draw]
         out = np.zeros((batch, frames, self.motion.shape[1]), dtype=np.float32)
         lengths = np.zeros(batch, dtype=np.int64)
         texts = []
@@ -156,6 +159,22 @@ class MotionDataset:
             lengths[i] = n
             texts.append(clip.texts[int(rng.integers(0, len(clip.texts)))] if clip.texts else "")
         return Batch(out, lengths, texts, picks)
+
+
+def stratum_weights(clips: list[Clip], balance: float) -> np.ndarray | None:
+    """Sampling probabilities that lift rare kinds of motion: each clip weighs
+    (clips in its stratum) ** -balance, so 0 keeps clips uniform (None) and 1 gives every
+    stratum the same share. Bandai set 1 has 38 walk-back clips against 861 runs in set 2;
+    drawn uniformly, a prompt to walk backwards is 0.6 % of the text batches and the model
+    walks forwards anyway. The stratum is the build's `tags["stratum"]`, else the source."""
+    if balance < 0:
+        raise UDEError(f"balance must be 0 or more, got {balance}")
+    if balance == 0 or not clips:
+        return None
+    keys = [c.tags.get("stratum", c.source) for c in clips]
+    counts = {k: keys.count(k) for k in set(keys)}
+    w = np.array([counts[k] ** -balance for k in keys])
+    return w / w.sum()
 
 
 def compute_stats(clips: list[Clip], motion: np.ndarray, audio: np.ndarray | None) -> dict[str, np.ndarray]:

@@ -66,6 +66,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .dataset import stratum_weights
 from .errors import UDEError, atomic_output
 
 STAGES = ("vq", "utt", "dmd")
@@ -116,6 +117,7 @@ class TrainOptions:
     text_encoder: object = None      # a loaded TextEncoder to reuse (Python callers, tests)
     stop_after: int | None = None    # stop cleanly after this many steps of this run, like time_limit
     init: str | None = None          # fine-tuning: a fresh stage starts from this bundle's weights
+    balance: float = 0.0             # clips drawn with weight (clips in their stratum) ** -balance
 
 
 # --- small helpers ------------------------------------------------------------------------
@@ -149,8 +151,8 @@ def dataset_key(root: Path, stats: dict) -> str:
 
 
 def _use_bundle_stats(ds, out: Path) -> None:
-    """The utt and dmd stages normalise with the bundle's statistics, those its VQ was
-    trained with, even when the dataset was rebuilt since (a rebuild with more music
+    """The utt and dmd stages normalise with the bundle's statistics (a VQ fine-tuned with
+    --init, with the init bundle's), those its VQ was trained with, even when the dataset was rebuilt since (a rebuild with more music
     shifts them): otherwise the VQ would tokenise frames it never saw, and the bundle's
     statistics would be replaced under its other modules at export."""
     from .bundle import _read_safetensors
@@ -500,9 +502,11 @@ def _load_tokens(run, vq_key: str) -> _Tokens:
     return _Tokens(table, flat, {k: np.asarray(v) for k, v in by_clip.items()})
 
 
-def _pick_rows(tok: _Tokens, clips: list[int], batch: int, rng) -> list[int]:
-    """Clips uniformly (as MotionDataset.sample), then one of each clip's windows."""
-    picks = [clips[i] for i in rng.integers(0, len(clips), batch)]
+def _pick_rows(tok: _Tokens, clips: list[int], batch: int, rng, p: np.ndarray | None = None) -> list[int]:
+    """Clips uniformly (as MotionDataset.sample) or with probabilities p, then one of each
+    clip's windows."""
+    draw = rng.integers(0, len(clips), batch) if p is None else rng.choice(len(clips), batch, p=p)
+    picks = [clips[i] for i in draw]
     return [int(tok.rows(c)[rng.integers(0, len(tok.rows(c)))]) for c in picks]
 
 
@@ -538,6 +542,7 @@ class _VQStage:
             raise UDEError(f"no training clip in {ds.root} is as long as the {run.window}-frame window; "
                            "use a smaller --window")
         self.val_clips = [c for c in ds.split("val") if c.length >= run.window]
+        self.p = stratum_weights(self.clips, run.opts.balance)
         torch.manual_seed(run.opts.seed)
         self.vq = build_module("vq", cfg).to(run.dist.device).train()
         self.model = run.dist.wrap(self.vq)
@@ -562,13 +567,16 @@ class _VQStage:
         import torch
 
         run = self.run
-        b = run.ds.sample(self.clips, run.opts.batch, run.window, run.rng)
+        b = run.ds.sample(self.clips, run.opts.batch, run.window, run.rng, self.p)
         x = torch.from_numpy(b.motion).to(run.dist.device)
         _, losses, idx = self.model(x)
         _step(losses["loss"], self.vq, self.optimizers["vq"], run.opts.grad_clip)
         self.counts += torch.bincount(idx.flatten(), minlength=self.counts.numel())
         every = run.opts.restart_every
-        if (fresh_start and step == 0) or (every > 0 and (step + 1) % every == 0):
+        # a fresh codebook's unused codes are revived at once; one given by --init has
+        # earned its codes, and a single batch leaves most of them unused
+        first = fresh_start and step == 0 and not run.opts.init
+        if first or (every > 0 and (step + 1) % every == 0):
             self.restarted += self._restart(step)
         return {k: v for k, v in losses.items() if k in COLUMNS["vq"]}
 
@@ -710,6 +718,7 @@ class _UTTStage:
         if not self.pools["train", "text"] and not self.pools["train", "audio"]:
             raise UDEError(f"dataset {ds.root} has no training clip with "
                            + ("music" if ratio == 1.0 else "text" if ratio == 0.0 else "text or music"))
+        self.p = {k: stratum_weights([ds.clips[i] for i in v], run.opts.balance) for k, v in self.pools.items()}
         self.audio_ratio = 0.0 if not self.pools["train", "audio"] else 1.0 if not self.pools["train", "text"] \
             else ratio
         self.texts = None
@@ -770,7 +779,7 @@ class _UTTStage:
         # the same modality on every process (a step-seeded draw), its own windows per process
         modality = "audio" if np.random.default_rng((run.opts.seed, step)).random() < self.audio_ratio else "text"
         size = (run.opts.audio_batch or run.opts.batch) if modality == "audio" else run.opts.batch
-        rows = _pick_rows(self.tok, self.pools["train", modality], size, run.rng)
+        rows = _pick_rows(self.tok, self.pools["train", modality], size, run.rng, self.p["train", modality])
         tokens, tmask, spans = _token_batch(run, self.tok, rows)
         feats, fmask = self.condition(modality, rows, spans, run.rng)
         glob, logits = self.gen(feats, fmask, modality, tokens)
@@ -852,6 +861,7 @@ class _DMDStage:
         self.run = run
         data = _TokenData(run, vq_key)
         self.tok, self.train_clips, self.val_clips = data.tok, data.clips["train"], data.clips["val"]
+        self.train_p = stratum_weights([run.ds.clips[i] for i in self.train_clips], run.opts.balance)
         if not self.train_clips:
             raise UDEError(f"dataset {run.ds.root} has no training clip of at least one token")
         self.diffusion = GaussianDiffusion.from_config(run.cfg.dmd)
@@ -880,7 +890,7 @@ class _DMDStage:
 
     def train_step(self, step: int, fresh_start: bool) -> dict:
         run = self.run
-        tokens, x0, mask = self.batch(_pick_rows(self.tok, self.train_clips, run.opts.batch, run.rng))
+        tokens, x0, mask = self.batch(_pick_rows(self.tok, self.train_clips, run.opts.batch, run.rng, self.train_p))
         loss = self.diffusion.training_loss(lambda x_t, t: self.model(x_t, t, tokens), x0, mask,
                                             vel_weight=run.cfg.dmd.vel_weight)
         _step(loss, self.dmd, self.optimizers["dmd"], run.opts.grad_clip)
@@ -1089,6 +1099,8 @@ def train(opts: TrainOptions) -> dict:
                            f"run `ude train vq --data {opts.data} --out {out}` first")
         vq_key = weights_key(out / "vq.safetensors")
         _use_bundle_stats(ds, out)
+    elif opts.init:
+        _use_bundle_stats(ds, Path(opts.init))  # a VQ fine-tuned on the frames it was trained on
 
     dist = _Dist(opts.device)
     stage_dir = out / "train" / opts.stage
@@ -1203,6 +1215,9 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--adv-start", type=int, help="utt: step the adversarial loss starts (default steps/5)")
     p.add_argument("--audio-ratio", type=float, default=0.3, help="utt: share of steps on music (default 0.3)")
     p.add_argument("--audio-batch", type=int, help="utt: windows per music step (default: --batch)")
+    p.add_argument("--balance", type=float, default=0.0, metavar="ALPHA",
+                   help="draw clips with weight (clips of their kind) ** -ALPHA; 0 uniform (default), "
+                        "1 every kind equally")
     p.add_argument("--token-stride", type=int, default=8, help="utt/dmd: tokens between cached windows")
     p.add_argument("--restart-every", type=int, default=200, help="vq: dead-code restart interval")
     p.add_argument("--grad-clip", type=float, default=1.0)

@@ -164,6 +164,13 @@ class VQVAE(nn.Module):
         self.encoder = Encoder(cfg, frame_dim, steps)
         self.quantizer = Quantizer(cfg)
         self.decoder = Decoder(cfg, frame_dim, steps)
+        # The first 3 channels are the root (rot6d: height and floor velocity; ude75: the
+        # translation): the body's whole path is integrated from them. At weight 1 the
+        # shipped VQ turns the train split's walking backwards (-3.1 m in 4 s) into +0.7 m.
+        # A buffer outside the state dict, so bundles load whatever the weight.
+        weights = torch.ones(frame_dim)
+        weights[:3] = cfg.root_weight
+        self.register_buffer("channel_weights", weights, persistent=False)
 
     @property
     def codebook_size(self) -> int:
@@ -202,9 +209,10 @@ class VQVAE(nn.Module):
         e = self.embed(x)
         q, idx, losses = self.quantizer(e)
         recon = self.decoder(q)
-        losses["rec"] = F.mse_loss(recon, x)
-        losses["vel"] = F.mse_loss(recon[:, 1:] - recon[:, :-1], x[:, 1:] - x[:, :-1]) if x.shape[1] > 1 \
-            else recon.new_zeros(())
+        w = self.channel_weights
+        losses["rec"] = ((recon - x) ** 2 * w).mean()
+        losses["vel"] = (((recon[:, 1:] - recon[:, :-1]) - (x[:, 1:] - x[:, :-1])) ** 2 * w).mean() \
+            if x.shape[1] > 1 else recon.new_zeros(())
         losses["loss"] = (losses["rec"] + self.cfg.vel_weight * losses["vel"]
                           + losses["codebook"] + self.cfg.beta * losses["commit"])
         return recon, losses, idx
