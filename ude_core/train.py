@@ -152,9 +152,10 @@ def dataset_key(root: Path, stats: dict) -> str:
 
 def _use_bundle_stats(ds, out: Path) -> None:
     """The utt and dmd stages normalise with the bundle's statistics (a VQ fine-tuned with
-    --init, with the init bundle's), those its VQ was trained with, even when the dataset was rebuilt since (a rebuild with more music
-    shifts them): otherwise the VQ would tokenise frames it never saw, and the bundle's
-    statistics would be replaced under its other modules at export."""
+    --init, with the init bundle's), those its VQ was trained with, even when the dataset
+    was rebuilt since (a rebuild with more music shifts them): otherwise the VQ would
+    tokenise frames it never saw, and the bundle's statistics would be replaced under its
+    other modules at export."""
     from .bundle import _read_safetensors
 
     file = out / "stats.safetensors"
