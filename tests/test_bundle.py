@@ -80,6 +80,12 @@ def test_config_from_dict_is_strict():
     d["window_frames"] = 162
     with pytest.raises(UDEError, match="multiple"):
         UDEConfig.from_dict(d)
+    d = default_config().to_dict()
+    d["vq"]["root_weight"] = -1.0
+    with pytest.raises(UDEError, match="root_weight must be positive"):
+        UDEConfig.from_dict(d)
+    del d["vq"]["root_weight"]  # bundles from before the key load with weight 1
+    assert UDEConfig.from_dict(d).vq.root_weight == 1.0
 
 
 def test_parameter_counts_near_the_release():

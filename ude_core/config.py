@@ -158,6 +158,7 @@ class UDEConfig:
             need(getattr(sub, width) % getattr(sub, heads) == 0,
                  f"{type(sub).__name__}.{width} is not divisible by its {heads}")
         need(self.vq.codebook_size >= 2, "codebook_size must be at least 2")
+        need(self.vq.root_weight > 0, f"vq.root_weight must be positive, got {self.vq.root_weight}")
         need(self.mate.max_len >= 1 + self.audio_window,
              f"mate.max_len {self.mate.max_len} cannot hold an audio window of {self.audio_window} frames")
         need(self.utt.max_cond_len >= self.mate.max_len, "utt.max_cond_len must be at least mate.max_len")
