@@ -574,10 +574,7 @@ class _VQStage:
         _step(losses["loss"], self.vq, self.optimizers["vq"], run.opts.grad_clip)
         self.counts += torch.bincount(idx.flatten(), minlength=self.counts.numel())
         every = run.opts.restart_every
-        # a fresh codebook's unused codes are revived at once; one given by --init has
-        # earned its codes, and a single batch leaves most of them unused
-        first = fresh_start and step == 0 and not run.opts.init
-        if first or (every > 0 and (step + 1) % every == 0):
+        if (fresh_start and step == 0) or (every > 0 and (step + 1) % every == 0):
             self.restarted += self._restart(step)
         return {k: v for k, v in losses.items() if k in COLUMNS["vq"]}
 
@@ -973,16 +970,17 @@ def _save_checkpoint(run, st, step: int, elapsed: float, finished: bool, extra: 
     run.dist.barrier()
 
 
-def _init_from(run, st, folder: str) -> None:
+def _init_from(run, st, folder: str) -> bool:
     """Fine-tuning: the stage's modules start from the weights in another bundle. Tensors
     that only this config has (e.g. aligned_audio's utt.slot_proj) keep their initial
     values, a module the bundle lacks starts from scratch; anything else that differs is
-    refused, since it would be a different model."""
+    refused, since it would be a different model. True when any module was loaded."""
     from .bundle import _read_safetensors
 
     root = Path(folder)
     if not (root / "config.json").is_file():
         raise UDEError(f"--init {folder}: not a model bundle (config.json is missing)")
+    loaded = False
     for name, m in st.modules.items():
         file = root / f"{name}.safetensors"
         if not file.is_file():
@@ -993,9 +991,11 @@ def _init_from(run, st, folder: str) -> None:
         if bad:
             raise UDEError(f"--init {file}: does not fit this config ({len(bad)} tensors differ, e.g. {bad[0]})")
         m.load_state_dict(given, strict=False)
+        loaded = True
         new = sorted(set(have) - set(given))
         if new:
             _say(run, f"note: {name} starts with {len(new)} new tensor(s) at their initial values ({new[0]}, ...)")
+    return loaded
 
 
 def _load_checkpoint(run, st, extra: dict) -> tuple[int, float]:
@@ -1122,9 +1122,11 @@ def train(opts: TrainOptions) -> dict:
     extra = {"vq": vq_key} if vq_key else {}
     resume = (stage_dir / "state.json").is_file()
     step, elapsed0 = _load_checkpoint(run, st, extra) if resume else (0, 0.0)
-    if opts.init and not resume:
-        _init_from(run, st, opts.init)
-    fresh_start = not resume
+    loaded = _init_from(run, st, opts.init) if opts.init and not resume else False
+    # fresh: the modules hold their random initialisation, so e.g. a new codebook's unused
+    # codes are revived after the first batch; a codebook given by --init has earned its
+    # codes, and one batch leaves most of them unused
+    fresh_start = not resume and not loaded
     log = _Log(stage_dir / "log.csv", opts.stage, step if resume else None, dist.main)
     _say(run, f"{'resuming at' if resume else 'starting'} step {step} of {opts.steps}: batch {opts.batch} "
               f"x {window} frames, {dist.world} process(es) on {dist.device}")
