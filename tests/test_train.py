@@ -228,6 +228,17 @@ def test_utt_resume_matches_an_uninterrupted_run(trained, data, minilm, tmp_path
     np.testing.assert_allclose([float(r["loss"]) for r in b], [float(r["loss"]) for r in a], rtol=1e-4)
 
 
+def test_state_keeps_the_recipe_and_a_resume_with_another_is_pointed_out(data, config_file, tmp_path, capsys):
+    kw = dict(config=str(config_file), steps=4)
+    T.train(opts("vq", data, tmp_path, stop_after=2, **kw))
+    state = json.loads((tmp_path / "train/vq/state.json").read_text())
+    assert state["recipe"]["balance"] == 0.0 and state["recipe"]["lr"] == 1e-3
+    capsys.readouterr()
+    T.train(opts("vq", data, tmp_path, balance=0.5, progress=True, **kw))
+    assert "other options than the checkpoint's: balance 0.0 -> 0.5" in capsys.readouterr().err
+    assert json.loads((tmp_path / "train/vq/state.json").read_text())["recipe"]["balance"] == 0.5
+
+
 def test_time_limit_and_sigterm_stop_with_a_checkpoint(data, config_file, tmp_path, monkeypatch):
     out = tmp_path / "m"
     code = T.main(["vq", "--data", str(data), "--out", str(out), "--config", str(config_file), "--steps", "50",

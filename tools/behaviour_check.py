@@ -104,15 +104,13 @@ def on_tempo(pace: float | None, bpm: float) -> bool:
     return pace is not None and min(abs(np.log(pace / (bpm * r))) for r in RATIOS) < np.log1p(ON_TEMPO)
 
 
-def reference_on_tempo(data: str, clips: int = 300, seconds: float = 12.0) -> dict:
+def reference_on_tempo(ds, clips: int = 300, seconds: float = 12.0) -> dict:
     """`on_tempo` on the data's real music pairs (train split): the share a motion that
     follows the tempo reaches with this beat detector, and the share for the same motion
     against another pair's tempo (chance)."""
-    from ude_core.dataset import MotionDataset
     from ude_core.features import decode
     from ude_core.music import motion_beat_times, natural_tempo
 
-    ds = MotionDataset.load(data)
     pairs = ds.split("train", audio=True)
     rng = np.random.default_rng(0)
     picks = [pairs[i] for i in rng.choice(len(pairs), min(clips, len(pairs)), replace=False)]
@@ -124,16 +122,15 @@ def reference_on_tempo(data: str, clips: int = 300, seconds: float = 12.0) -> di
             "wrong_music": round(float(np.mean([on_tempo(p, b) for p, b in zip(paces, wrong)])), 3)}
 
 
-def run_round_trip(pipe, data: str, kinds=("walk-back", "walk", "run"), seconds: float = 4.0) -> dict:
+def run_round_trip(pipe, ds, kinds=("walk-back", "walk", "run"), seconds: float = 4.0) -> dict:
     """Can the tokens hold a direction at all? Real windows of each kind of travel (first
     `seconds` of each clip, turned to face +Z) through the VQ's encoder and decoder:
     mean forward travel of the real and the reconstructed motion, per split."""
     import torch
 
-    from ude_core.dataset import MotionDataset, face_forward
+    from ude_core.dataset import face_forward
     from ude_core.features import decode
 
-    ds = MotionDataset.load(data)
     mean = pipe._stat("motion_mean", ds.motion.shape[1]).numpy()
     std = pipe._stat("motion_std", ds.motion.shape[1]).numpy()
     n = int(seconds * pipe.config.fps) // pipe.config.downsample * pipe.config.downsample
@@ -236,15 +233,19 @@ def main(argv=None) -> int:
                                   "on its real music pairs")
     a = p.parse_args(argv)
     pipe = UDEPipeline.load(a.model)
+    ds = None
+    if a.data:
+        from ude_core.dataset import MotionDataset
+        ds = MotionDataset.load(a.data)
     result = {}
     if not a.music_only:
         result["text"] = run_text(pipe, a.samples, decoder=a.decoder)
-        if a.data:
-            result["text"]["vq_round_trip"] = run_round_trip(pipe, a.data)
+        if ds is not None:
+            result["text"]["vq_round_trip"] = run_round_trip(pipe, ds)
     if not a.text_only:
         result["music"] = run_music(pipe, a.samples)
-        if a.data:
-            result["music"]["on_tempo_reference"] = reference_on_tempo(a.data)
+        if ds is not None:
+            result["music"]["on_tempo_reference"] = reference_on_tempo(ds)
     text = json.dumps(result, indent=2)
     print(text)
     if a.json:

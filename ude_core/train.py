@@ -17,7 +17,7 @@ Files under --out (a bundle, bundle.py's format, plus training state):
     config.json, *.safetensors, stats.safetensors, MODEL_CARD.md   the bundle
     train/tokens.npz            VQ tokens of every window, keyed by dataset + VQ hash
     train/MODEL_CARD.md         the card last given with --card
-    train/<stage>/state.json    step, elapsed time, rng states, names of the two files below
+    train/<stage>/state.json    step, elapsed time, rng states, recipe, names of the two files below
     train/<stage>/model-<step>.safetensors   weights of the stage's modules
     train/<stage>/optim-<step>.pt            optimiser states (torch.save; read back with
                                              weights_only=True, so never unpickled code)
@@ -118,6 +118,17 @@ class TrainOptions:
     stop_after: int | None = None    # stop cleanly after this many steps of this run, like time_limit
     init: str | None = None          # fine-tuning: a fresh stage starts from this bundle's weights
     balance: float = 0.0             # clips drawn with weight (clips in their stratum) ** -balance
+
+
+# The options that shape what a run learns; state.json keeps them so that a bundle can say how
+# it was made and a resume with other ones is pointed out (device, paths, logging are left out).
+RECIPE = ("steps", "batch", "lr", "warmup", "schedule", "window", "seed", "adv", "adv_start",
+          "audio_ratio", "audio_batch", "token_stride", "restart_every", "grad_clip",
+          "weight_decay", "init", "balance")
+
+
+def recipe(opts: TrainOptions) -> dict:
+    return {k: getattr(opts, k) for k in RECIPE}
 
 
 # --- small helpers ------------------------------------------------------------------------
@@ -961,7 +972,7 @@ def _save_checkpoint(run, st, step: int, elapsed: float, finished: bool, extra: 
         doc = {"stage": run.opts.stage, "step": step, "elapsed": elapsed, "finished": finished,
                "model": model_name, "optim": optim_name, "world_size": run.dist.world,
                "numpy_rng": [s["numpy"] for s in states], "config": run.cfg.to_dict(),
-               "data": run.data_key, **extra}
+               "recipe": recipe(run.opts), "data": run.data_key, **extra}
         with atomic_output(run.dir / "state.json") as tmp:
             tmp.write_text(json.dumps(doc, indent=1), encoding="utf-8")
         for old in list(run.dir.glob("model-*.safetensors")) + list(run.dir.glob("optim-*.pt")):
@@ -1015,6 +1026,10 @@ def _load_checkpoint(run, st, extra: dict) -> tuple[int, float]:
             raise UDEError(f"the {run.opts.stage} checkpoint in {run.dir} was trained on another VQ; use --fresh")
     if doc.get("data") != run.data_key:
         _say(run, "note: the dataset changed since the checkpoint; training goes on with the new data")
+    before, now = doc.get("recipe", {}), recipe(run.opts)
+    changed = [f"{k} {before[k]} -> {now[k]}" for k in RECIPE if k in before and before[k] != now[k]]
+    if changed:
+        _say(run, "note: resuming with other options than the checkpoint's: " + ", ".join(changed))
     try:
         tensors = load_file(str(run.dir / doc["model"]), device=str(run.dist.device))
         optim = torch.load(run.dir / doc["optim"], map_location=run.dist.device, weights_only=True)
