@@ -5,6 +5,7 @@ import pytest
 
 from ude_core import beatsync
 from ude_core.audio import BEAT_COLUMN, ONSET_COLUMN, TEMPOGRAM_COLUMNS
+from ude_core.errors import UDEError
 from ude_core.job import Options, Segment, parse_job_text
 from ude_core.motion import KIND_AUDIO, KIND_TEXT, Motion
 from ude_core.music import motion_bas, motion_beat_times, natural_tempo
@@ -98,6 +99,52 @@ def test_apply_syncs_only_audio_spans():
     np.testing.assert_allclose(out.trans[40], audio.trans[0], atol=1e-6)
 
 
+def gliding(seconds, fps=20.0):
+    """A body gliding at a constant 1 m/s: no kinematic beat of its own."""
+    t = np.arange(int(round(seconds * fps))) / fps
+    trans = np.stack([t, np.full_like(t, 0.9), np.zeros_like(t)], axis=1).astype(np.float32)
+    return Motion(fps, trans, np.zeros((len(t), 24, 3), np.float32))
+
+
+def test_accent_puts_the_beats_where_asked_and_keeps_the_ends():
+    motion = gliding(8.0)
+    beats = grid(120, 8.0, offset=0.3)
+    out = beatsync.accent(motion, beats, 0.25)
+    assert out.num_frames == motion.num_frames
+    np.testing.assert_allclose(out.trans[[0, -1]], motion.trans[[0, -1]], atol=1e-6)
+    speed = np.diff(out.trans[:, 0]) * 20.0
+    np.testing.assert_allclose(speed[[0, -1]], 1.0, atol=0.02)  # the ends keep their speed: chains meet
+    assert np.all(np.diff(out.trans[:, 0]) > 0)  # re-timed, never reversed
+    found = motion_beat_times(out)
+    inner = beats[(beats > 0.5) & (beats < 7.5)]  # the accent fades out over the first and last beat
+    assert len(found) >= len(inner) and np.abs(found[:, None] - inner[None, :]).min(axis=0).max() < 0.03
+    assert natural_tempo(found) == pytest.approx(120.0, rel=0.03)
+    assert speed.min() < 0.9 and speed.max() > 1.05  # slower into each beat, faster between
+    assert beatsync.accent(motion, beats, 0.0) is motion
+
+
+def test_accent_beats_follow_the_plans_ratio():
+    b = grid(180, 6.0, offset=0.1)
+    slow = beatsync.SyncPlan(beats=b, music_bpm=180.0, ratio=2.0, scale=0.9)
+    np.testing.assert_array_equal(beatsync.accent_beats(slow, b[1::2] + 0.01), b[1::2])  # the motion's phase
+    np.testing.assert_array_equal(beatsync.accent_beats(slow, b[0::2] - 0.02), b[0::2])
+    half = beatsync.SyncPlan(beats=b, music_bpm=50.0, ratio=0.5, scale=1.0)
+    np.testing.assert_allclose(np.diff(beatsync.accent_beats(half, [])), np.diff(b).mean() / 2)
+    same = beatsync.SyncPlan(beats=b, music_bpm=120.0, ratio=1.0, scale=1.0)
+    np.testing.assert_array_equal(beatsync.accent_beats(same, []), b)
+
+
+def test_sync_span_accent_gives_a_steady_pace_to_motion_without_one():
+    music = grid(120, 12.0, offset=0.2)
+    sync = beatsync.plan(music, model_bpm=100.0)
+    model = gliding(12.0 * 1.2)
+    plain = beatsync.sync_span(model, 240, sync, accent_depth=0.0)
+    out = beatsync.sync_span(model, 240, sync, accent_depth=0.25)
+    assert natural_tempo(motion_beat_times(plain)) != pytest.approx(120.0, rel=0.2)  # only rounding noise
+    assert natural_tempo(motion_beat_times(out)) == pytest.approx(120.0, rel=0.05)
+    assert motion_bas(out, music) > 0.8
+
+
 def test_pipeline_beat_sync_keeps_the_musics_length(pipe, song):
     segs = [Segment("text", prompt="a person waves", seconds=1.0), Segment("audio", path=str(song))]
     (plain,) = pipe.generate(segs, Options(seed=3, beat_sync=False))
@@ -118,6 +165,13 @@ def test_beat_sync_option_in_jobs_and_validation(tmp_path):
     assert job.options.beat_sync is False
     with pytest.raises(Exception, match="beat_sync"):
         parse_job_text('beat_sync = 1\n[[segments]]\nkind = "text"\nprompt = "x"\nseconds = 1\n', tmp_path)
+    (job,) = parse_job_text('beat_accent = 0.4\n[[segments]]\nkind = "text"\nprompt = "x"\nseconds = 1\n',
+                            tmp_path)
+    assert job.options.beat_accent == 0.4 and Options().beat_accent == 0.3
+    for bad in ("0.9", "-0.1", "nan"):
+        with pytest.raises(UDEError, match="beat_accent must be between 0 and 0.6"):
+            parse_job_text(f'beat_accent = {bad}\n[[segments]]\nkind = "text"\nprompt = "x"\nseconds = 1\n',
+                           tmp_path)
 
 
 def test_cli_switch():
@@ -130,3 +184,6 @@ def test_cli_switch():
     assert options_from_args(parser.parse_args(["--audio", "x.wav"])).beat_sync is True
     assert options_from_args(parser.parse_args(["--audio", "x.wav", "--no-beat-sync"])).beat_sync is False
     assert options_from_args(parser.parse_args(["--audio", "x.wav"]), Options(beat_sync=False)).beat_sync is False
+    assert options_from_args(parser.parse_args(["--audio", "x.wav", "--beat-accent", "0.1"])).beat_accent == 0.1
+    with pytest.raises(UDEError, match="beat_accent"):
+        options_from_args(parser.parse_args(["--audio", "x.wav", "--beat-accent", "2"]))

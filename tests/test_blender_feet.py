@@ -18,6 +18,7 @@ from ude_blender import apply as ap  # noqa: E402
 from ude_blender import keys, mapping as mp, ops, timeline  # noqa: E402
 from ude_core.cleanup import clean_motion  # noqa: E402
 from ude_core.contacts import CONTACT_NAMES  # noqa: E402
+from ude_core.job import Options  # noqa: E402
 
 FPS = 24
 HOLD = 1e-3  # metres: a planted foot moves less than this over its contact span
@@ -168,6 +169,8 @@ def test_beat_sync_switch_reaches_the_engine(walk):
     rig = tb.mixamo_apose()
     generate(rig)
     assert walk.calls[-1][1].beat_sync is True
+    assert walk.calls[-1][1].beat_accent == pytest.approx(Options().beat_accent)  # the panel's default is the engine's
     bpy.context.scene.ude.beat_sync = False
+    bpy.context.scene.ude.beat_accent = 0.5
     generate(rig)
-    assert walk.calls[-1][1].beat_sync is False
+    assert walk.calls[-1][1].beat_sync is False and walk.calls[-1][1].beat_accent == pytest.approx(0.5)

@@ -86,7 +86,7 @@ def build_request(context) -> ap.Request:
         anchors.append(anchor)
         labels.append(label)
     options = Options(seed=s.seed, samples=s.variations, decoder=s.decoder, steps=s.steps,
-                      cleanup=s.cleanup, beat_sync=s.beat_sync).validate()
+                      cleanup=s.cleanup, beat_sync=s.beat_sync, beat_accent=s.beat_accent).validate()
     p = prefs.get(context)
     target = s.target
     mapping = None

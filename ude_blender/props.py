@@ -75,6 +75,9 @@ class UDE_PG_scene(bpy.types.PropertyGroup):
     beat_sync: BoolProperty(name="Beat Sync", default=True,
                             description="Music: the motion takes the music's tempo and its kinematic beats "
                                         "land on the music's beats")
+    beat_accent: FloatProperty(name="Beat Accent", default=0.3, min=0.0, max=0.6, subtype="FACTOR",
+                               description="With Beat Sync: how much the motion eases into each beat "
+                                           "(0: not at all)")
     scale_root: BoolProperty(name="Scale Root Motion", default=True,
                              description="Scale root motion to the rig's leg length, so feet do not slide")
     nla: BoolProperty(name="NLA Strip per Segment",

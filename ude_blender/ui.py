@@ -128,6 +128,9 @@ class UDE_PT_output(bpy.types.Panel):
         col.prop(s, "scale_root")
         col.prop(s, "cleanup")
         col.prop(s, "beat_sync")
+        row = col.row()
+        row.active = s.beat_sync
+        row.prop(s, "beat_accent")
         scene = context.scene
         n = len(sequencer.sound_strips(getattr(context, "sequencer_scene", None) or scene))
         col.label(text=f"{sequencer.fps_of(scene):g} fps, {n} sound strip(s)")

@@ -14,6 +14,11 @@ make the training pairs (music.pair_with_music):
 3. `sync_span`: the decoded motion is played back `scale` times faster, so that it
    lasts as long as the music again, and time-warped (smoothly, each step between beats
    stretched by at most 15-35 %) so that its kinematic beats land on the music's.
+4. `accent`: the network's own beats are irregular and shallow (a tempo detector finds
+   no steady pace in them), so the motion is also re-timed to ease into every beat it
+   should hit (every music beat, every other one or every half, as the plan says): its
+   playback rate dips by `Options.beat_accent` around each and rises between them. The
+   poses stay the network's; only their timing gets the pulse a dancer gives them.
 
 Off with `Options.beat_sync = False` (`--no-beat-sync`): the motion is then the model's
 alone, as `ude eval` measures it with that flag.
@@ -30,6 +35,7 @@ from .motion import Motion
 RATIOS = (1.0, 2.0, 0.5)  # music beats per motion beat; ties go to the first
 MAX_SCALE = 2.0  # never ask the model for more than twice (or less than half) the tokens
 MAX_STRETCHES = (1.15, 1.25, 1.35)  # local warp limits tried (see sync_span); 1.2-1.25 is best alone
+ACCENT_WIDTH = 0.15  # the rate dip's standard deviation, in beat intervals: a short ease, not a sway
 
 
 @dataclass(frozen=True)
@@ -124,13 +130,66 @@ def snap(motion_beats, music_beats, duration: float, tolerance: float = 0.5,
     return np.array(src), np.array(dst)
 
 
-def sync_span(motion: Motion, frames: int, sync: SyncPlan) -> Motion:
+def accent_beats(sync: SyncPlan, motion_beats) -> np.ndarray:
+    """The beats a synced motion hits: every music beat, every half beat (ratio 0.5) or
+    every other beat (ratio 2), of the two phases the one nearer the motion's own beats."""
+    from .metrics import beat_align_score
+
+    b = np.sort(np.asarray(sync.beats, dtype=np.float64))
+    if sync.ratio < 1 and len(b) >= 2:
+        return np.sort(np.concatenate([b, (b[1:] + b[:-1]) / 2]))
+    if sync.ratio > 1:
+        phases = [b[i::2] for i in range(2)]
+        return max(phases, key=lambda g: beat_align_score(g, motion_beats, sigma=0.05) or 0.0)
+    return b
+
+
+def accent(motion: Motion, beats, depth: float, width: float = ACCENT_WIDTH) -> Motion:
+    """The motion re-timed to ease into each of `beats` (seconds): the playback rate dips
+    by `depth` (a Gaussian `width` beat intervals wide) around each beat and is raised
+    between them so that the motion keeps its length; it fades to 1 over the first and
+    last beat interval, so the ends keep their pose and their speed and chains meet."""
+    from dataclasses import replace
+
+    beats = np.sort(np.asarray(beats, dtype=np.float64))
+    n = motion.num_frames
+    if depth <= 0 or n < 3 or len(beats) < 2:
+        return motion
+    tau = np.arange(n) / motion.fps
+    interval = float(np.median(np.diff(beats)))
+    dip = np.exp(-0.5 * ((tau[:, None] - beats[None, :]) / (width * interval)) ** 2).max(axis=1)
+    envelope = np.clip(np.minimum(tau, tau[-1] - tau) / interval, 0.0, 1.0)
+    if envelope.sum() <= 0:
+        return motion
+    mean = float((envelope * dip).sum() / envelope.sum())
+    rate = 1.0 - depth * envelope * (dip - mean)  # source seconds per output second; mean 1
+    t = np.concatenate([[0.0], np.cumsum((rate[1:] + rate[:-1]) / 2)]) / motion.fps
+    t *= tau[-1] / t[-1]  # the sum's rounding: the last frame stays the last
+    trans, poses = motion.sample_at(t)
+    contacts = None
+    if motion.contacts is not None:
+        from .contacts import resample_contacts
+
+        contacts = resample_contacts(motion.contacts, motion.fps, t)
+    return replace(motion, trans=trans, poses=poses, tokens=None, segments=None, contacts=contacts)
+
+
+def sync_span(motion: Motion, frames: int, sync: SyncPlan, accent_depth: float = 0.0) -> Motion:
     """A motion (the model's, at `sync.scale` times the output length) played back in
-    `frames` frames, its kinematic beats moved onto the music's.
+    `frames` frames, its kinematic beats moved onto the music's, then `accent`ed on them.
 
     A smooth warp changes the joint speed between its anchors and can flatten shallow
     speed minima, so warps of a few strengths (and the plain playback) are made and the
     one whose kinematic beats meet the music's beats best (the Beat Align Score) is kept."""
+    from .music import motion_beat_times
+
+    best = _warped(motion, frames, sync)
+    if accent_depth > 0 and best.num_frames >= 3:
+        best = accent(best, accent_beats(sync, motion_beat_times(best)), accent_depth)
+    return best
+
+
+def _warped(motion: Motion, frames: int, sync: SyncPlan) -> Motion:
     from .music import motion_bas, motion_beat_times, time_warp
 
     if motion.num_frames < 2 or frames < 2:
@@ -159,7 +218,8 @@ def _resize(motion: Motion, frames: int) -> Motion:
     return replace(motion, trans=trans, poses=poses, tokens=None, segments=None, contacts=None)
 
 
-def apply(motion: Motion, spans: list[tuple[int, int, int, SyncPlan | None]]) -> Motion:
+def apply(motion: Motion, spans: list[tuple[int, int, int, SyncPlan | None]],
+          accent_depth: float = 0.0) -> Motion:
     """Sync the audio spans of a whole job's motion. spans: (first frame, end frame,
     output frames, plan) per segment in order, covering the motion; text spans and
     unsynced audio (plan None) keep their frames."""
@@ -170,7 +230,7 @@ def apply(motion: Motion, spans: list[tuple[int, int, int, SyncPlan | None]]) ->
         piece = replace(motion, trans=motion.trans[start:end], poses=motion.poses[start:end],
                         tokens=None, segments=None, contacts=None)
         if sync is not None:
-            piece = sync_span(piece, frames, sync)
+            piece = sync_span(piece, frames, sync, accent_depth)
         trans.append(piece.trans)
         poses.append(piece.poses)
     return replace(motion, trans=np.concatenate(trans), poses=np.concatenate(poses),

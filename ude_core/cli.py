@@ -130,6 +130,8 @@ def _write_motions(motions, out: Path) -> list[Path]:
 
 def add_generate_arguments(g) -> None:
     """The options of `ude generate` (also taken by the add-on's headless batch)."""
+    from .job import MAX_BEAT_ACCENT, Options
+
     g.add_argument("--text", help="a prompt, e.g. 'a person waves with the left hand'")
     g.add_argument("--seconds", type=float, default=4.0, help="length of the text segment (default 4)")
     g.add_argument("--audio", help="a music file (wav, ogg, flac); after the text segment if both are given")
@@ -151,6 +153,9 @@ def add_generate_arguments(g) -> None:
                    help="keep the decoded motion as it is: no foot locking, leg IK or grounding")
     g.add_argument("--no-beat-sync", dest="beat_sync", action="store_false", default=None,
                    help="music: keep the model's own pace and timing instead of the music's tempo and beats")
+    g.add_argument("--beat-accent", type=float, metavar="DEPTH",
+                   help=f"music, with beat sync: how much the motion eases into each beat, 0 (not at all) "
+                        f"to {MAX_BEAT_ACCENT} (default {Options.beat_accent})")
     g.add_argument("--model", help="model bundle folder (default: the model shipped in assets/)")
     g.add_argument("--text-weights", help="CLIP ViT-B/32 weights, for a model trained with CLIP")
 
@@ -162,7 +167,7 @@ def options_from_args(a, base=None):
     given = {"seed": a.seed, "samples": a.samples, "decoder": a.decoder, "steps": a.steps,
              "temperature": a.temperature, "top_k": a.top_k, "top_p": a.top_p,
              "cleanup": getattr(a, "cleanup", None), "audio_hop": getattr(a, "audio_hop", None),
-             "beat_sync": getattr(a, "beat_sync", None)}
+             "beat_sync": getattr(a, "beat_sync", None), "beat_accent": getattr(a, "beat_accent", None)}
     return replace(base or Options(), **{k: v for k, v in given.items() if v is not None}).validate()
 
 

@@ -39,6 +39,7 @@ import numpy as np
 
 from . import metrics
 from .errors import UDEError, atomic_output
+from .job import Options
 from .pipeline import UDEPipeline
 
 FORMAT, FORMAT_VERSION = "ude-eval", 1
@@ -70,6 +71,7 @@ class EvalOptions:
     cleanup: bool = True  # the pipeline's foot clean-up (ude_core.cleanup)
     audio_hop: int | None = None  # the music window's hop in tokens; None: the model's
     beat_sync: bool = True  # the pipeline's beat sync (ude_core.beatsync)
+    beat_accent: float = Options.beat_accent  # the beat sync's accent depth
 
 
 class _DatasetMusicPipeline(UDEPipeline):
@@ -165,6 +167,8 @@ def evaluate(opts: EvalOptions, text_encoder=None) -> dict:
         raise UDEError("retrieval needs at least 2 candidate texts")
     if opts.limit is not None and opts.limit < 1:
         raise UDEError(f"--limit must be at least 1, got {opts.limit}")
+    Options(decoder=opts.decoder, steps=opts.steps, audio_hop=opts.audio_hop,
+            beat_accent=opts.beat_accent).validate()  # before the long part, not at its first clip
     ds = MotionDataset.load(opts.data)
     model_dir = Path(opts.model) if opts.model else default_model_dir()
     if model_dir is None:
@@ -276,10 +280,10 @@ def evaluate(opts: EvalOptions, text_encoder=None) -> dict:
 
 def _generate(pipe, ds, text, music, opts: EvalOptions) -> tuple[list, list]:
     """One motion per clip, of the clip's length: from its first text or from its music."""
-    from .job import Options, Segment
+    from .job import Segment
 
     options = dict(decoder=opts.decoder, steps=opts.steps, cleanup=opts.cleanup, audio_hop=opts.audio_hop,
-                   beat_sync=opts.beat_sync)
+                   beat_sync=opts.beat_sync, beat_accent=opts.beat_accent)
     gen_text, gen_music = [], []
     feet = {"text": [], "music": []}
     for i, c in enumerate(text):
@@ -456,7 +460,7 @@ def cmd_eval(a) -> int:
     opts = EvalOptions(data=a.data, model=a.model, evaluator=a.evaluator, split=a.split, seed=a.seed,
                        decoder=a.decoder, steps=a.steps, limit=a.limit, text_weights=a.text_weights,
                        cleanup=a.cleanup, audio_hop=a.audio_hop, beat_sync=a.beat_sync,
-                       evaluator_steps=a.evaluator_steps, device=a.device)
+                       beat_accent=a.beat_accent, evaluator_steps=a.evaluator_steps, device=a.device)
     if not Path(a.json).parent.is_dir():
         raise UDEError(f"{a.json}: folder {Path(a.json).parent} does not exist")
     result = evaluate(opts)
@@ -520,6 +524,8 @@ def add_eval_parser(subparsers) -> argparse.ArgumentParser:
                    help="evaluate the decoded motion without the foot clean-up")
     p.add_argument("--no-beat-sync", dest="beat_sync", action="store_false",
                    help="evaluate the model's music motion without the beat sync")
+    p.add_argument("--beat-accent", type=float, metavar="DEPTH", default=Options.beat_accent,
+                   help=f"the beat sync's accent depth (default {Options.beat_accent})")
     p.add_argument("--text-weights", help="CLIP ViT-B/32 weights, for a model trained with CLIP")
     p.add_argument("--out", help="train-evaluator: the evaluator folder to write")
     p.add_argument("--evaluator-steps", type=int, default=2000, help="evaluator training steps")

@@ -70,6 +70,9 @@ def check_seconds(seconds, what: str = "seconds") -> float:
     return float(seconds)
 
 
+MAX_BEAT_ACCENT = 0.6  # beyond it the motion all but stops on every beat
+
+
 @dataclass(frozen=True)
 class Options:
     """How to sample and decode; the same for every segment of a job."""
@@ -84,6 +87,7 @@ class Options:
     cleanup: bool = True  # plant the feet (ude_core.cleanup): foot locking, leg IK, grounding
     audio_hop: int | None = None  # tokens the music window slides per step; None: the model's
     beat_sync: bool = True  # music: the motion takes the music's tempo and lands on its beats (beatsync)
+    beat_accent: float = 0.3  # with beat_sync: how much the motion eases into each beat (0: not at all)
 
     def validate(self) -> "Options":
         if self.decoder not in ("vq", "dmd"):
@@ -102,6 +106,8 @@ class Options:
             raise UDEError(f"top_p must be in (0, 1], got {self.top_p}")
         if self.audio_hop is not None and not 1 <= self.audio_hop <= 40:
             raise UDEError(f"audio_hop must be between 1 and 40 tokens, got {self.audio_hop}")
+        if not (math.isfinite(self.beat_accent) and 0 <= self.beat_accent <= MAX_BEAT_ACCENT):
+            raise UDEError(f"beat_accent must be between 0 and {MAX_BEAT_ACCENT}, got {self.beat_accent}")
         for name in ("cleanup", "beat_sync"):
             if not isinstance(getattr(self, name), bool):
                 raise UDEError(f"{name} must be true or false, got {getattr(self, name)!r}")
@@ -150,7 +156,7 @@ def _options(raw: dict, defaults: Options, where: str) -> Options:
     kw = {}
     for key in _OPTION_KEYS & set(raw):
         kind = {"decoder": str, "temperature": float, "top_p": float, "cleanup": bool,
-                "beat_sync": bool}.get(key, int)
+                "beat_sync": bool, "beat_accent": float}.get(key, int)
         kw[key] = _typed(raw[key], kind, f"{where}.{key}")
     try:
         return replace(defaults, **kw).validate()

@@ -333,7 +333,7 @@ class UDEPipeline:
         for j in range(b):
             m = feats.decode(frames[j], self.frame_repr, fps=self.config.fps)
             if any(sync is not None for *_, sync in spans):
-                m = beatsync.apply(m, spans)
+                m = beatsync.apply(m, spans, options.beat_accent)
             m.tokens, m.segments, m.texts = tokens[j].numpy(), seg_frames, texts
             if options.cleanup:
                 from .cleanup import clean_motion
