@@ -8,8 +8,8 @@ and measures one physical quantity on the generated motion (several seeds each):
 limb (which wrist rises), direction (forward vs backward travel), speed (run vs walk),
 style (energy of an energetic vs a tired person). For music it renders two songs, each
 at three tempos, with seeds not used in training, and measures the motion's pace, joint
-speed and Beat Align Score, with the pipeline's beat sync and without it, and how pace and
-speed scale with the tempo. With --data it also sends real walking, running and walking
+speed and Beat Align Score with the pipeline's beat sync (with and without its accent) and
+without it, and how pace and speed scale with the tempo. With --data it also sends real walking, running and walking
 backwards through the VQ alone (can the tokens hold the direction?) and scores the data's
 own music pairs with the pace test (what a motion that follows the tempo reaches).
 """
@@ -86,6 +86,8 @@ def run_text(pipe, samples: int, seconds: float = 4.0, decoder: str = "vq") -> d
 
 SWEEP_GENRES = ("backbeat_rock", "swing")
 SWEEP_BPM = (84.0, 112.0, 140.0)
+# the pipeline as shipped, its beat sync without the accent, and the network alone
+MUSIC_MODES = {"beat_sync": {}, "no_accent": {"beat_accent": 0.0}, "model_alone": {"beat_sync": False}}
 
 
 def tempo_slope(tempos, values) -> float:
@@ -156,8 +158,8 @@ def run_music(pipe, samples: int, seconds: float = 12.0) -> dict:
     changes), all outside the data build's seeds. Per song: the Beat Align Score (and
     against as many beats at random times), the motion's pace (60 / the median interval
     between its kinematic beats), whether that pace is on the tempo (`on_tempo`: within 8 %
-    of the tempo, its half or its double) and its mean joint speed, with the beat sync and
-    without (the model alone). Per genre and mode: how pace and joint speed scale with the tempo
+    of the tempo, its half or its double) and its mean joint speed, in each of MUSIC_MODES.
+    Per genre and mode: how pace and joint speed scale with the tempo
     (`tempo_slope`). And the model's own pace over all songs, the figure `beat_sync_bpm`
     in a model's config should hold; and the pace slope the beat detector reports when the
     model's own motion is only played faster or slower (`detector_slope`), the yardstick
@@ -179,9 +181,9 @@ def run_music(pipe, samples: int, seconds: float = 12.0) -> dict:
                 rand_beats = np.sort(np.random.default_rng(1).uniform(0, seconds * 60, len(beats)))
                 row = {"music_beats": int(len(beats)),
                        "tracked_bpm": round(float(natural_tempo(beats / 60.0) or 0.0), 1)}
-                for name, sync in (("beat_sync", True), ("model_alone", False)):
+                for name, mode in MUSIC_MODES.items():
                     motions = pipe.generate([Segment("audio", path=str(path))],
-                                            Options(seed=5, samples=samples, beat_sync=sync))
+                                            Options(seed=5, samples=samples, **mode))
                     bas, control, pace, speed = [], [], [], []
                     for m in motions:
                         j = m.joints()
@@ -189,7 +191,7 @@ def run_music(pipe, samples: int, seconds: float = 12.0) -> dict:
                         control.append(metrics.music_beat_align_score(j, m.fps, rand_beats))
                         pace.append(natural_tempo(motion_beat_times(m)) or 0.0)
                         speed.append(np.linalg.norm(np.diff(j, axis=0), axis=-1).mean() * m.fps)
-                    if not sync:
+                    if not mode.get("beat_sync", True):
                         own += pace
                         alone += motions
                     row[name] = {"bas": round(float(np.mean(bas)), 4),
@@ -203,7 +205,7 @@ def run_music(pipe, samples: int, seconds: float = 12.0) -> dict:
             rows["tempo_slope"] = {
                 name: {k: round(tempo_slope(tempos, [r[name][k] for r in rows.values()]), 2)
                        for k in ("pace_bpm", "joint_speed")}
-                for name in ("beat_sync", "model_alone")}
+                for name in MUSIC_MODES}
             out[genre] = rows
     out["model_pace_bpm"] = round(float(np.median(own)), 1)
     out["detector_slope"] = round(detector_slope(alone), 2)
