@@ -5,11 +5,13 @@
 
 Each check contrasts two prompts written in phrasings outside the training templates
 and measures one physical quantity on the generated motion (several seeds each):
-limb (which wrist rises), direction (forward vs backward travel), speed (run vs walk),
-style (energy of an energetic vs a tired person). For music it renders two songs, each
-at three tempos, with seeds not used in training, and measures the motion's pace, joint
-speed and Beat Align Score with the pipeline's beat sync (with and without its accent) and
-without it, and how pace and speed scale with the tempo. With --data it also sends real walking, running and walking
+limb (which wrist rises), direction (forward vs backward travel, and the share of the
+backward prompt's samples that travel backwards), speed (run vs walk), style (energy of
+an energetic vs a tired person); direction_seen repeats direction in a training
+phrasing. For music it renders two songs, each at three tempos, with seeds not used in
+training, and measures the motion's pace, joint speed and Beat Align Score with the
+pipeline's beat sync (with and without its accent) and without it, and how pace and
+speed scale with the tempo. With --data it also sends real walking, running and walking
 backwards through the VQ alone (can the tokens hold the direction?) and scores the data's
 own music pairs with the pace test (what a motion that follows the tempo reaches).
 """
@@ -39,7 +41,10 @@ CONTRASTS = {
     "direction": ("a woman steps forwards across the room", "a woman steps backwards across the room"),
     "speed": ("a man sprints as fast as he can", "a man strolls along slowly"),
     "style": ("an excited, energetic kid walks around", "an exhausted, sleepy man walks around"),
+    # the one pair in a training phrasing: can the model walk backwards at all?
+    "direction_seen": ("a person walks forward", "a person walks backwards"),
 }
+BACKWARDS = -0.3  # metres of forward travel in 4 s below which a sample walked backwards
 
 
 def wrist_rise(m) -> tuple[float, float]:
@@ -76,11 +81,13 @@ def run_text(pipe, samples: int, seconds: float = 4.0, decoder: str = "vq") -> d
                          "left_prompt_rise_lr": np.mean([wrist_rise(m) for m in ma], 0).round(3).tolist(),
                          "right_prompt_rise_lr": np.mean([wrist_rise(m) for m in mb], 0).round(3).tolist()}
         else:
-            f = {"direction": forward_travel, "speed": root_speed, "style": energy}[name]
+            f = {"direction": forward_travel, "speed": root_speed, "style": energy}[name.split("_")[0]]
             va, vb = [f(m) for m in ma], [f(m) for m in mb]
             out[name] = {"prompts": [a, b], "measure": f.__name__, "first": round(float(np.mean(va)), 3),
                          "second": round(float(np.mean(vb)), 3),
                          "pairs_ordered": float(np.mean([x > y for x in va for y in vb]))}
+            if f is forward_travel:
+                out[name]["second_backwards"] = float(np.mean([v < BACKWARDS for v in vb]))
     return out
 
 
