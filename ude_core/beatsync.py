@@ -157,7 +157,11 @@ def accent(motion: Motion, beats, depth: float, width: float = ACCENT_WIDTH) -> 
         return motion
     tau = np.arange(n) / motion.fps
     interval = float(np.median(np.diff(beats)))
-    dip = np.exp(-0.5 * ((tau[:, None] - beats[None, :]) / (width * interval)) ** 2).max(axis=1)
+    if not interval > 0:
+        return motion
+    k = np.clip(np.searchsorted(beats, tau), 1, len(beats) - 1)
+    nearest = np.minimum(np.abs(tau - beats[k - 1]), np.abs(tau - beats[k]))  # O(frames): long songs too
+    dip = np.exp(-0.5 * (nearest / (width * interval)) ** 2)
     envelope = np.clip(np.minimum(tau, tau[-1] - tau) / interval, 0.0, 1.0)
     if envelope.sum() <= 0:
         return motion
