@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import contextlib
 import os
-import tempfile
 import warnings
 from pathlib import Path
 from typing import Callable, Iterator
@@ -36,25 +35,27 @@ def atomic_output(path: str | os.PathLike) -> Iterator[Path]:
     path = Path(path)
     if not path.parent.exists():
         raise UDEError(f"{path}: folder {path.parent} does not exist")
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix + ".tmp", dir=path.parent)
-    os.close(fd)
-    tmp_path = Path(tmp)
+    tmp_path = _new_temp(path)
     try:
         yield tmp_path
-        if tmp_path.exists():
-            os.chmod(tmp_path, _mode_for(path))
+        if tmp_path.exists() and path.exists():
+            os.chmod(tmp_path, path.stat().st_mode & 0o7777)
         os.replace(tmp_path, path)
     finally:
         tmp_path.unlink(missing_ok=True)
 
 
-def _mode_for(path: Path) -> int:
-    try:
-        return path.stat().st_mode & 0o7777
-    except OSError:
-        umask = os.umask(0o022)  # reading the umask means setting it; put it straight back
-        os.umask(umask)
-        return 0o666 & ~umask
+def _new_temp(path: Path) -> Path:
+    """An empty new file beside `path`, created 0666 so that the kernel applies the umask
+    (reading the umask would mean setting it, for every thread of the process at once)."""
+    for _ in range(100):
+        tmp = path.parent / f".{path.stem}.{os.urandom(4).hex()}{path.suffix}.tmp"
+        try:
+            os.close(os.open(tmp, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o666))
+            return tmp
+        except FileExistsError:
+            continue
+    raise UDEError(f"{path}: could not create a temporary file beside it")
 
 
 @contextlib.contextmanager
