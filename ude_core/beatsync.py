@@ -189,7 +189,8 @@ def sync_span(motion: Motion, frames: int, sync: SyncPlan, accent_depth: float =
 
     best = _warped(motion, frames, sync)
     if accent_depth > 0 and best.num_frames >= 3:
-        best = accent(best, accent_beats(sync, motion_beat_times(best)), accent_depth)
+        own = motion_beat_times(best) if sync.ratio > 1 else ()  # only a phase choice needs them
+        best = accent(best, accent_beats(sync, own), accent_depth)
     return best
 
 
