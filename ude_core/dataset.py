@@ -16,6 +16,7 @@ from the same heading, as generation does.
 from __future__ import annotations
 
 import json
+from collections import Counter
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -144,8 +145,7 @@ class MotionDataset:
         clips drawn uniformly or with probabilities p (`stratum_weights`)."""
         if not clips:
             raise UDEError("no clips to sample from")
-        draw = rng.integers(0, len(clips), batch) if p is None else rng.choice(len(clips), batch, p=p)
-        picks = [clips[i] for i in draw]
+        picks = [clips[i] for i in draw_clips(len(clips), batch, rng, p)]
         out = np.zeros((batch, frames, self.motion.shape[1]), dtype=np.float32)
         lengths = np.zeros(batch, dtype=np.int64)
         texts = []
@@ -161,6 +161,12 @@ class MotionDataset:
         return Batch(out, lengths, texts, picks)
 
 
+def draw_clips(n: int, batch: int, rng: np.random.Generator, p: np.ndarray | None = None) -> np.ndarray:
+    """`batch` indices into n clips: uniform (the stream runs made before weights existed
+    keep), or with probabilities p."""
+    return rng.integers(0, n, batch) if p is None else rng.choice(n, batch, p=p)
+
+
 def stratum_weights(clips: list[Clip], balance: float) -> np.ndarray | None:
     """Sampling probabilities that lift rare kinds of motion: each clip weighs
     (clips in its stratum) ** -balance, so 0 keeps clips uniform (None) and 1 gives every
@@ -172,7 +178,7 @@ def stratum_weights(clips: list[Clip], balance: float) -> np.ndarray | None:
     if balance == 0 or not clips:
         return None
     keys = [c.tags.get("stratum", c.source) for c in clips]
-    counts = {k: keys.count(k) for k in set(keys)}
+    counts = Counter(keys)
     w = np.array([counts[k] ** -balance for k in keys])
     return w / w.sum()
 

@@ -66,7 +66,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .dataset import stratum_weights
+from .dataset import draw_clips, stratum_weights
 from .errors import UDEError, atomic_output
 
 STAGES = ("vq", "utt", "dmd")
@@ -517,8 +517,7 @@ def _load_tokens(run, vq_key: str) -> _Tokens:
 def _pick_rows(tok: _Tokens, clips: list[int], batch: int, rng, p: np.ndarray | None = None) -> list[int]:
     """Clips uniformly (as MotionDataset.sample) or with probabilities p, then one of each
     clip's windows."""
-    draw = rng.integers(0, len(clips), batch) if p is None else rng.choice(len(clips), batch, p=p)
-    picks = [clips[i] for i in draw]
+    picks = [clips[i] for i in draw_clips(len(clips), batch, rng, p)]
     return [int(tok.rows(c)[rng.integers(0, len(tok.rows(c)))]) for c in picks]
 
 
