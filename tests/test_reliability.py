@@ -396,6 +396,17 @@ def test_atomic_output_gives_the_permissions_open_would(tmp_path):
     assert old.read_bytes() == b"new" and old.stat().st_mode & 0o777 == 0o604
 
 
+
+def test_atomic_output_keeps_the_mode_when_the_writer_replaces_the_file(tmp_path):
+    """safetensors' save_file writes a private 0600 file of its own over the temporary one."""
+    from safetensors.numpy import save_file
+
+    with atomic_output(tmp_path / "w.safetensors") as tmp:
+        save_file({"x": np.zeros(3, np.float32)}, str(tmp))
+    (tmp_path / "plain").write_bytes(b"")
+    assert (tmp_path / "w.safetensors").stat().st_mode & 0o777 == (tmp_path / "plain").stat().st_mode & 0o777
+
+
 def test_a_failing_second_job_keeps_the_first_jobs_file_and_the_old_second(model, tmp_path, capsys, words):
     (tmp_path / "second.npz").write_bytes(b"old")
     (tmp_path / "job.toml").write_text(

@@ -36,10 +36,14 @@ def atomic_output(path: str | os.PathLike) -> Iterator[Path]:
     if not path.parent.exists():
         raise UDEError(f"{path}: folder {path.parent} does not exist")
     tmp_path = _new_temp(path)
+    fresh_mode = tmp_path.stat().st_mode & 0o7777
     try:
         yield tmp_path
-        if tmp_path.exists() and path.exists():
-            os.chmod(tmp_path, path.stat().st_mode & 0o7777)
+        if tmp_path.exists():
+            # writers that replace the file (safetensors writes its own 0600 file) lose our mode
+            mode = path.stat().st_mode & 0o7777 if path.exists() else fresh_mode
+            if tmp_path.stat().st_mode & 0o7777 != mode:
+                os.chmod(tmp_path, mode)
         os.replace(tmp_path, path)
     finally:
         tmp_path.unlink(missing_ok=True)
