@@ -86,6 +86,11 @@ def test_config_from_dict_is_strict():
         UDEConfig.from_dict(d)
     del d["vq"]["root_weight"]  # bundles from before the key load with weight 1
     assert UDEConfig.from_dict(d).vq.root_weight == 1.0
+    d["top_k"] = d["vq"]["codebook_size"] + 1
+    with pytest.raises(UDEError, match="top_k must be between 0"):
+        UDEConfig.from_dict(d)
+    del d["top_k"]  # older bundles sample from the whole distribution
+    assert UDEConfig.from_dict(d).top_k == 0
 
 
 def test_parameter_counts_near_the_release():

@@ -286,6 +286,21 @@ def test_velocity_term_penalises_jitter_not_an_offset():
                                              "dmd": {**default_config().to_dict()["dmd"], "prediction": "x0"}})
 
 
+def test_channel_weights_scale_both_terms_per_channel():
+    diff = GaussianDiffusion(100, prediction="sample")
+    x0, t = torch.randn(2, 8, 5), torch.tensor([3, 70])
+    off = torch.zeros(1, 1, 5)
+    off[..., 0] = 0.1  # an error on the first (root) channel only
+    w = torch.from_numpy(DMD(DMDConfig(width=32, heads=2, ff=64, enc_layers=1, dec_layers=1, root_weight=10.0),
+                             5, K).channel_weights.numpy())
+    assert w.tolist() == [10.0, 10.0, 10.0, 1.0, 1.0]
+    plain = diff.training_loss(lambda x, tt: x0 + off, x0, t=t)
+    heavy = diff.training_loss(lambda x, tt: x0 + off, x0, t=t, weights=w)
+    assert heavy.item() == pytest.approx(10 * plain.item())
+    off[..., 0], off[..., 4] = 0.0, 0.1  # the same error on a body channel is not weighted
+    assert diff.training_loss(lambda x, tt: x0 + off, x0, t=t, weights=w).item() == pytest.approx(plain.item())
+
+
 def frame_dmd(prediction="sample"):
     cfg = DMDConfig(width=32, heads=2, ff=64, enc_layers=1, dec_layers=2, dropout=0.0, num_steps=100,
                     prediction=prediction, frame_condition=True)

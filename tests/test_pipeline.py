@@ -58,6 +58,19 @@ def test_seed_is_deterministic_and_samples_differ(pipe):
     assert tuple(c[0].tokens) != tuple(a[0].tokens)
 
 
+def test_top_k_defaults_to_the_models_and_0_means_all_tokens(model_dir, monkeypatch):
+    pipe = UDEPipeline.load(model_dir)
+    monkeypatch.setattr(pipe.config, "top_k", 7)
+    seen = []
+    original = pipe.bundle.utt.sample
+    monkeypatch.setattr(pipe.bundle.utt, "sample", lambda *a, **k: seen.append(k["top_k"]) or original(*a, **k))
+    for options in (Options(), Options(top_k=3), Options(top_k=0)):
+        pipe.generate([text()], options)
+    assert seen == [7, 3, None]
+    with pytest.raises(UDEError, match="top_k must be 0"):
+        Options(top_k=-1).validate()
+
+
 def test_chained_segments_carry_the_8_token_prefix(pipe, song, monkeypatch):
     seen = []
     original = pipe.bundle.utt.sample

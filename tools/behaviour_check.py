@@ -67,10 +67,10 @@ def energy(m) -> float:
     return float(np.linalg.norm(np.diff(j, axis=0), axis=2).mean() * m.fps)
 
 
-def run_text(pipe, samples: int, seconds: float = 4.0, decoder: str = "vq") -> dict:
+def run_text(pipe, samples: int, seconds: float = 4.0, decoder: str = "vq", sampling=None) -> dict:
     out = {}
     for name, (a, b) in CONTRASTS.items():
-        opts = Options(seed=11, samples=samples, decoder=decoder)
+        opts = Options(seed=11, samples=samples, decoder=decoder, **(sampling or {}))
         ma = pipe.generate([Segment("text", prompt=a, seconds=seconds)], opts)
         mb = pipe.generate([Segment("text", prompt=b, seconds=seconds)], opts)
         if name.startswith("limb"):
@@ -160,7 +160,7 @@ def run_round_trip(pipe, ds, kinds=("walk-back", "walk", "run"), seconds: float 
     return out
 
 
-def run_music(pipe, samples: int, seconds: float = 12.0) -> dict:
+def run_music(pipe, samples: int, seconds: float = 12.0, sampling=None) -> dict:
     """One song per genre rendered at three tempos with the same seed (so only the tempo
     changes), all outside the data build's seeds. Per song: the Beat Align Score (and
     against as many beats at random times), the motion's pace (60 / the median interval
@@ -190,7 +190,7 @@ def run_music(pipe, samples: int, seconds: float = 12.0) -> dict:
                        "tracked_bpm": round(float(natural_tempo(beats / 60.0) or 0.0), 1)}
                 for name, mode in MUSIC_MODES.items():
                     motions = pipe.generate([Segment("audio", path=str(path))],
-                                            Options(seed=5, samples=samples, **mode))
+                                            Options(seed=5, samples=samples, **mode, **(sampling or {})))
                     bas, control, pace, speed = [], [], [], []
                     for m in motions:
                         j = m.joints()
@@ -240,19 +240,23 @@ def main(argv=None) -> int:
     p.add_argument("--decoder", choices=("vq", "dmd"), default="vq", help="decoder for the text checks")
     p.add_argument("--data", help="dataset folder: also the VQ round trip of real travel and on_tempo "
                                   "on its real music pairs")
+    p.add_argument("--temperature", type=float, default=Options.temperature, help="the UTT's sampling")
+    p.add_argument("--top-k", type=int, help="default: the model's")
+    p.add_argument("--top-p", type=float)
     a = p.parse_args(argv)
+    sampling = {"temperature": a.temperature, "top_k": a.top_k, "top_p": a.top_p}
     pipe = UDEPipeline.load(a.model)
     ds = None
     if a.data:
         from ude_core.dataset import MotionDataset
         ds = MotionDataset.load(a.data)
-    result = {}
+    result = {"sampling": sampling}
     if not a.music_only:
-        result["text"] = run_text(pipe, a.samples, decoder=a.decoder)
+        result["text"] = run_text(pipe, a.samples, decoder=a.decoder, sampling=sampling)
         if ds is not None:
             result["text"]["vq_round_trip"] = run_round_trip(pipe, ds)
     if not a.text_only:
-        result["music"] = run_music(pipe, a.samples)
+        result["music"] = run_music(pipe, a.samples, sampling=sampling)
         if ds is not None:
             result["music"]["on_tempo_reference"] = reference_on_tempo(ds)
     text = json.dumps(result, indent=2)

@@ -146,9 +146,9 @@ def add_generate_arguments(g) -> None:
                         "paper's token-by-token window, slowest)")
     g.add_argument("--steps", type=int,
                    help="diffusion steps for --decoder dmd (default: the model's; 1000 = full DDPM)")
-    g.add_argument("--temperature", type=float)
-    g.add_argument("--top-k", type=int)
-    g.add_argument("--top-p", type=float)
+    g.add_argument("--temperature", type=float, help="token sampling temperature (default 1)")
+    g.add_argument("--top-k", type=int, help="sample among the k likeliest tokens (default: the model's; 0: all)")
+    g.add_argument("--top-p", type=float, help="nucleus sampling: the likeliest tokens up to this mass (default: off)")
     g.add_argument("--no-cleanup", dest="cleanup", action="store_false", default=None,
                    help="keep the decoded motion as it is: no foot locking, leg IK or grounding")
     g.add_argument("--no-beat-sync", dest="beat_sync", action="store_false", default=None,

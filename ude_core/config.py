@@ -95,6 +95,7 @@ class DMDConfig:
     prediction: str = "epsilon"  # what the network predicts: "epsilon" (the paper), "sample" (x0) or "v"
     frame_condition: bool = False  # also add each token's encoding to its frames (the paper: pooled only)
     vel_weight: float = 0.0    # velocity term on the predicted x0 (not in the paper; against jitter)
+    root_weight: float = 1.0   # loss weight of the root channels, as vq.root_weight (not in the paper)
 
 
 @dataclass
@@ -108,6 +109,9 @@ class UDEConfig:
     window_frames: int = 160   # training window, 8 s
     audio_hop: int = 1         # tokens the music window slides per MATE encoding; 1 = the authors' window
     beat_sync_bpm: float = 100.0  # the model's own pace with music, in motion beats per minute (beatsync)
+    # Sampling default: draw each token among the k likeliest (0: from the whole distribution).
+    # A trained model's setting: it cuts the tail where the prompt's rarer details get lost.
+    top_k: int = 0
     audio_dim: int = 438
     audio_fps: int = 60
     vq: VQConfig = field(default_factory=VQConfig)
@@ -158,13 +162,17 @@ class UDEConfig:
             need(getattr(sub, width) % getattr(sub, heads) == 0,
                  f"{type(sub).__name__}.{width} is not divisible by its {heads}")
         need(self.vq.codebook_size >= 2, "codebook_size must be at least 2")
-        need(self.vq.root_weight > 0, f"vq.root_weight must be positive, got {self.vq.root_weight}")
+        for sub in ("vq", "dmd"):
+            w = getattr(self, sub).root_weight
+            need(w > 0, f"{sub}.root_weight must be positive, got {w}")
         need(self.mate.max_len >= 1 + self.audio_window,
              f"mate.max_len {self.mate.max_len} cannot hold an audio window of {self.audio_window} frames")
         need(self.utt.max_cond_len >= self.mate.max_len, "utt.max_cond_len must be at least mate.max_len")
         need(self.utt.block_size >= self.window_tokens, "utt.block_size must hold a window of tokens")
         need(1 <= self.audio_hop <= self.window_tokens, "audio_hop must be between 1 and a window of tokens")
         need(20 <= self.beat_sync_bpm <= 300, "beat_sync_bpm must be between 20 and 300")
+        need(0 <= self.top_k <= self.vq.codebook_size,
+             f"top_k must be between 0 (off) and the codebook size {self.vq.codebook_size}, got {self.top_k}")
         need(self.dmd.schedule in ("linear", "cosine"), f"unknown diffusion schedule {self.dmd.schedule!r}")
         need(self.dmd.sampler in ("ddpm", "ddim"), f"unknown sampler {self.dmd.sampler!r}")
         need(self.dmd.prediction in ("epsilon", "sample", "v"),

@@ -79,10 +79,11 @@ class GaussianDiffusion:
 
     def training_loss(self, model_fn: ModelFn, x0: torch.Tensor, mask: torch.Tensor | None = None,
                       t: torch.Tensor | None = None, noise: torch.Tensor | None = None,
-                      generator=None, vel_weight: float = 0.0) -> torch.Tensor:
+                      generator=None, vel_weight: float = 0.0, weights: torch.Tensor | None = None) -> torch.Tensor:
         """MSE against the noise, x0 or v, as `prediction` says; mask (B, T) True where a
-        frame counts. vel_weight > 0 adds the MSE of the predicted x0's frame-to-frame
-        differences (MDM's velocity loss), which a per-frame loss leaves free: jitter."""
+        frame counts, weights (D,) per channel or None. vel_weight > 0 adds the MSE of the
+        predicted x0's frame-to-frame differences (MDM's velocity loss), which a per-frame
+        loss leaves free: jitter."""
         if t is None:
             t = self.sample_timesteps(x0.shape[0], generator, x0.device)
         if noise is None:
@@ -92,10 +93,11 @@ class GaussianDiffusion:
         target = {"epsilon": noise, "sample": x0}.get(self.prediction)
         if target is None:
             target = self._at(self.alpha_bar.sqrt(), t, x0) * noise - self._at((1 - self.alpha_bar).sqrt(), t, x0) * x0
-        loss = _masked_mean((out - target) ** 2, mask)
+        w = 1.0 if weights is None else weights
+        loss = _masked_mean((out - target) ** 2 * w, mask)
         if vel_weight:
             x0_hat = self.eps_and_x0(out, x_t, t)[1]
-            vel = (x0_hat.diff(dim=1) - x0.diff(dim=1)) ** 2
+            vel = (x0_hat.diff(dim=1) - x0.diff(dim=1)) ** 2 * w
             loss = loss + vel_weight * _masked_mean(vel, None if mask is None else mask[:, 1:] & mask[:, :-1])
         return loss
 

@@ -30,6 +30,7 @@ import torch.nn as nn
 
 from .config import DMDConfig
 from .errors import UDEError
+from .features import channel_weights
 
 
 def sinusoid(positions: torch.Tensor, dim: int) -> torch.Tensor:
@@ -65,6 +66,9 @@ class DMD(nn.Module):
         self.frame_in = nn.Linear(frame_dim, d)
         self.decoder = encoder(cfg, cfg.dec_layers)
         self.out = nn.Sequential(nn.LayerNorm(d), nn.Linear(d, frame_dim))
+        # the loss weights of the frame channels (root_weight: see vq.py); not saved
+        weights = torch.from_numpy(channel_weights(frame_dim, cfg.root_weight))
+        self.register_buffer("channel_weights", weights, persistent=False)
 
     def condition(self, tokens: torch.Tensor) -> Condition:
         """Token sequence (B, N) -> its Condition."""

@@ -72,6 +72,9 @@ class EvalOptions:
     audio_hop: int | None = None  # the music window's hop in tokens; None: the model's
     beat_sync: bool = True  # the pipeline's beat sync (ude_core.beatsync)
     beat_accent: float = Options.beat_accent  # the beat sync's accent depth
+    temperature: float = Options.temperature  # the UTT's sampling, as in `ude generate`
+    top_k: int | None = Options.top_k
+    top_p: float | None = Options.top_p
 
 
 class _DatasetMusicPipeline(UDEPipeline):
@@ -167,8 +170,7 @@ def evaluate(opts: EvalOptions, text_encoder=None) -> dict:
         raise UDEError("retrieval needs at least 2 candidate texts")
     if opts.limit is not None and opts.limit < 1:
         raise UDEError(f"--limit must be at least 1, got {opts.limit}")
-    Options(decoder=opts.decoder, steps=opts.steps, audio_hop=opts.audio_hop,
-            beat_accent=opts.beat_accent).validate()  # before the long part, not at its first clip
+    Options(**_sampling(opts)).validate()  # before the long part, not at its first clip
     ds = MotionDataset.load(opts.data)
     model_dir = Path(opts.model) if opts.model else default_model_dir()
     if model_dir is None:
@@ -278,12 +280,18 @@ def evaluate(opts: EvalOptions, text_encoder=None) -> dict:
     }
 
 
+def _sampling(opts: EvalOptions) -> dict:
+    """The generation Options that an evaluation shares with `ude generate`."""
+    return dict(decoder=opts.decoder, steps=opts.steps, cleanup=opts.cleanup, audio_hop=opts.audio_hop,
+                beat_sync=opts.beat_sync, beat_accent=opts.beat_accent, temperature=opts.temperature,
+                top_k=opts.top_k, top_p=opts.top_p)
+
+
 def _generate(pipe, ds, text, music, opts: EvalOptions) -> tuple[list, list]:
     """One motion per clip, of the clip's length: from its first text or from its music."""
     from .job import Segment
 
-    options = dict(decoder=opts.decoder, steps=opts.steps, cleanup=opts.cleanup, audio_hop=opts.audio_hop,
-                   beat_sync=opts.beat_sync, beat_accent=opts.beat_accent)
+    options = _sampling(opts)
     gen_text, gen_music = [], []
     feet = {"text": [], "music": []}
     for i, c in enumerate(text):
@@ -460,7 +468,8 @@ def cmd_eval(a) -> int:
     opts = EvalOptions(data=a.data, model=a.model, evaluator=a.evaluator, split=a.split, seed=a.seed,
                        decoder=a.decoder, steps=a.steps, limit=a.limit, text_weights=a.text_weights,
                        cleanup=a.cleanup, audio_hop=a.audio_hop, beat_sync=a.beat_sync,
-                       beat_accent=a.beat_accent, evaluator_steps=a.evaluator_steps, device=a.device)
+                       beat_accent=a.beat_accent, temperature=a.temperature, top_k=a.top_k, top_p=a.top_p,
+                       evaluator_steps=a.evaluator_steps, device=a.device)
     if not Path(a.json).parent.is_dir():
         raise UDEError(f"{a.json}: folder {Path(a.json).parent} does not exist")
     result = evaluate(opts)
@@ -526,6 +535,10 @@ def add_eval_parser(subparsers) -> argparse.ArgumentParser:
                    help="evaluate the model's music motion without the beat sync")
     p.add_argument("--beat-accent", type=float, metavar="DEPTH", default=Options.beat_accent,
                    help=f"the beat sync's accent depth (default {Options.beat_accent})")
+    p.add_argument("--temperature", type=float, default=Options.temperature,
+                   help=f"the UTT's sampling temperature (default {Options.temperature})")
+    p.add_argument("--top-k", type=int, help="sample among the k likeliest tokens (default: the model's; 0: all)")
+    p.add_argument("--top-p", type=float, help="nucleus sampling (default: off)")
     p.add_argument("--text-weights", help="CLIP ViT-B/32 weights, for a model trained with CLIP")
     p.add_argument("--out", help="train-evaluator: the evaluator folder to write")
     p.add_argument("--evaluator-steps", type=int, default=2000, help="evaluator training steps")

@@ -18,6 +18,14 @@ from .errors import UDEError
 from .motion import Motion
 
 FRAME_DIMS = {"ude75": 75, "rot6d": 147}
+ROOT_CHANNELS = 3  # both layouts start with the root, from which the body's whole path is integrated
+
+
+def channel_weights(frame_dim: int, root_weight: float) -> np.ndarray:
+    """Per-channel loss weights (frame_dim,): root_weight on the root channels, 1 elsewhere."""
+    w = np.ones(frame_dim, np.float32)
+    w[:ROOT_CHANNELS] = root_weight
+    return w
 
 
 def heading_yaw(root_rot: np.ndarray) -> np.ndarray:

@@ -82,7 +82,7 @@ class Options:
     decoder: str = "vq"  # "vq" (fast, deterministic) or "dmd" (diffusion, seeded)
     steps: int | None = None  # diffusion steps (DDIM below the model's 1000; all = DDPM); None: the model's
     temperature: float = 1.0
-    top_k: int | None = None
+    top_k: int | None = None  # sample among the k likeliest tokens; None: the model's; 0: all tokens
     top_p: float | None = None
     cleanup: bool = True  # plant the feet (ude_core.cleanup): foot locking, leg IK, grounding
     audio_hop: int | None = None  # tokens the music window slides per step; None: the model's
@@ -100,8 +100,8 @@ class Options:
             raise UDEError(f"steps must be between 1 and 1000, got {self.steps}")
         if not (math.isfinite(self.temperature) and self.temperature > 0):
             raise UDEError(f"temperature must be positive, got {self.temperature}")
-        if self.top_k is not None and self.top_k < 1:
-            raise UDEError(f"top_k must be at least 1, got {self.top_k}")
+        if self.top_k is not None and self.top_k < 0:
+            raise UDEError(f"top_k must be 0 (all tokens) or more, got {self.top_k}")
         if self.top_p is not None and not 0 < self.top_p <= 1:
             raise UDEError(f"top_p must be in (0, 1], got {self.top_p}")
         if self.audio_hop is not None and not 1 <= self.audio_hop <= 40:

@@ -151,7 +151,8 @@ class UDEPipeline:
     # --- token sampling ---------------------------------------------------------------
     def _sample_kw(self, ctx: _Context) -> dict:
         o = ctx.options
-        return dict(temperature=o.temperature, top_k=o.top_k, top_p=o.top_p, generator=ctx.generator)
+        top_k = self.config.top_k if o.top_k is None else o.top_k
+        return dict(temperature=o.temperature, top_k=top_k or None, top_p=o.top_p, generator=ctx.generator)
 
     def _text_tokens(self, seg: Segment, prefix, ctx: _Context, batch: int):
         """Tokens for a text segment; beyond the UTT's block, slide with half a block of context."""

@@ -900,7 +900,7 @@ class _DMDStage:
         run = self.run
         tokens, x0, mask = self.batch(_pick_rows(self.tok, self.train_clips, run.opts.batch, run.rng, self.train_p))
         loss = self.diffusion.training_loss(lambda x_t, t: self.model(x_t, t, tokens), x0, mask,
-                                            vel_weight=run.cfg.dmd.vel_weight)
+                                            vel_weight=run.cfg.dmd.vel_weight, weights=self.dmd.channel_weights)
         _step(loss, self.dmd, self.optimizers["dmd"], run.opts.grad_clip)
         return {"loss": loss}
 
@@ -918,7 +918,8 @@ class _DMDStage:
             for i in range(0, len(rows), run.opts.batch):
                 tokens, x0, mask = self.batch(rows[i:i + run.opts.batch])
                 loss = self.diffusion.training_loss(lambda x_t, t: self.dmd(x_t, t, tokens), x0, mask,
-                                                    generator=gen, vel_weight=run.cfg.dmd.vel_weight)
+                                                    generator=gen, vel_weight=run.cfg.dmd.vel_weight,
+                                                    weights=self.dmd.channel_weights)
                 total, count = total + float(loss) * len(tokens), count + len(tokens)
         self.dmd.train()
         return {"val_loss": total / count}

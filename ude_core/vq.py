@@ -24,6 +24,7 @@ import torch.nn.functional as F
 
 from .config import VQConfig
 from .errors import UDEError
+from .features import channel_weights
 
 
 class ResBlock(nn.Module):
@@ -168,8 +169,7 @@ class VQVAE(nn.Module):
         # translation): the body's whole path is integrated from them. At weight 1 the
         # shipped VQ turns the train split's walking backwards (-3.1 m in 4 s) into +0.7 m.
         # A buffer outside the state dict, so bundles load whatever the weight.
-        weights = torch.ones(frame_dim)
-        weights[:3] = cfg.root_weight
+        weights = torch.from_numpy(channel_weights(frame_dim, cfg.root_weight))
         self.register_buffer("channel_weights", weights, persistent=False)
 
     @property
