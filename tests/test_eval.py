@@ -175,6 +175,7 @@ def test_eval_end_to_end(data, model, trained_evaluator, minilm, tmp_path):
     check_schema(result)
     r = result["results"]
     assert result["clips"] == {"text": 6, "music": 3, "skipped": 1, "nearest_neighbour_music": 3}
+    assert result["options"]["top_k"] == 0  # the sampling used: this model's (all tokens), not "None"
     ret = result["protocol"]["retrieval"]
     assert ret["reduced"] and ret["candidates"] == 2 and ret["distinct_test_texts"] == 2
     assert any("only 2 distinct texts" in n for n in result["notes"])
