@@ -138,6 +138,24 @@ def test_samplers_recover_gaussian_data_with_the_exact_denoiser(sampler, steps, 
     assert x.std().item() == pytest.approx(s, rel=rel)
 
 
+@pytest.mark.parametrize("sampler,steps,eta", [("ddpm", None, None), ("ddim", 10, 0.0), ("ddim", 10, 1.0)])
+def test_known_channels_end_at_their_values_and_leave_the_rest_alone(sampler, steps, eta):
+    """The exact denoiser treats channels independently, so imputing some must not move the others."""
+    diff = GaussianDiffusion(100)
+    eps = gaussian_eps(0.5, 0.3, diff)
+    values = torch.randn(3, 6, 4, dtype=torch.float64)
+    mask = torch.tensor([True, False, True, False])
+    kw = {} if eta is None else {"eta": eta}
+
+    def run(known):
+        return diff.sample(eps, (3, 6, 4), sampler, steps, generator=torch.Generator().manual_seed(2),
+                           dtype=torch.float64, known=known, **kw)
+    free, held = run(None), run((values, mask))
+    assert torch.allclose(held[..., mask], values[..., mask], atol=1e-9)
+    assert torch.allclose(held[..., ~mask], free[..., ~mask], atol=1e-9)
+    assert torch.allclose(run((values, torch.zeros(4, dtype=torch.bool))), free, atol=1e-12)
+
+
 def test_progress_and_cancel():
     diff = GaussianDiffusion(100)
     eps = gaussian_eps(0.0, 1.0, diff)

@@ -140,6 +140,25 @@ def test_diffusion_decoder_is_seeded_and_diverse(pipe):
     assert not np.allclose(a[0].poses, a[1].poses)
 
 
+def _path(m):
+    """Pelvis height and floor speed per frame: what the root channels carry."""
+    return m.trans[:, 1], np.linalg.norm(np.diff(m.trans[:, [0, 2]], axis=0), axis=1)
+
+
+def test_diffusion_decoder_keeps_the_codebooks_root(pipe, model_dir):
+    opts = dict(seed=5, cleanup=False)
+    (vq,) = pipe.generate([text()], Options(**opts))
+    (dmd,) = pipe.generate([text()], Options(decoder="dmd", steps=5, **opts))
+    np.testing.assert_array_equal(dmd.tokens, vq.tokens)
+    for a, b in zip(_path(dmd), _path(vq)):
+        np.testing.assert_allclose(a, b, atol=1e-4)
+    assert not np.allclose(dmd.poses, vq.poses, atol=1e-3)  # the body is the DMD's own
+    bundle = load_bundle(model_dir)
+    bundle.config.dmd.vq_root = False
+    (free,) = UDEPipeline(bundle).generate([text()], Options(decoder="dmd", steps=5, **opts))
+    assert not np.allclose(_path(free)[1], _path(vq)[1], atol=1e-3)
+
+
 def test_progress_and_cancel(pipe):
     stages = []
     pipe.generate([text()], progress=lambda stage, f: stages.append((stage, f)))

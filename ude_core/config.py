@@ -96,6 +96,9 @@ class DMDConfig:
     frame_condition: bool = False  # also add each token's encoding to its frames (the paper: pooled only)
     vel_weight: float = 0.0    # velocity term on the predicted x0 (not in the paper; against jitter)
     root_weight: float = 1.0   # loss weight of the root channels, as vq.root_weight (not in the paper)
+    # Sample with the root channels held to the VQ decoder's reading of the same tokens (not
+    # in the paper): the DMD alone drifts towards the data's common forward travel.
+    vq_root: bool = False
 
 
 @dataclass
@@ -232,7 +235,8 @@ def default_config(frame_dim: int = 147, text_dim: int = 384, text_encoder: str 
     """The shipped CPU-sized model (see the module docstring for the sizing)."""
     return UDEConfig(name="default", frame_dim=frame_dim, text_dim=text_dim, text_encoder=text_encoder,
                      utt=UTTConfig(aligned_audio=True),
-                     dmd=DMDConfig(prediction="sample", frame_condition=True, vel_weight=0.5))
+                     dmd=DMDConfig(prediction="sample", frame_condition=True, vel_weight=0.5,
+                                   vq_root=True))
 
 
 def config_by_name(name: str) -> UDEConfig:

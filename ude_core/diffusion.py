@@ -12,6 +12,11 @@ velocity term of `training_loss` removes; v lies between the two. DDPM uses the
 fixed-small variance (the posterior variance beta~_t), as the authors' release; DDIM
 runs on any number of evenly spaced steps, and with steps = num_steps and eta = 1 it is
 the same sampler.
+
+Both samplers can hold some channels to known clean values (`known`, imputation as in
+MDM's editing): at every step the prediction's x0 takes the known values there and its
+noise is recomputed to match, so x_t stays on the path that ends exactly at them while
+the network fills in the rest around them.
 """
 
 from __future__ import annotations
@@ -24,6 +29,7 @@ import torch
 from .errors import Cancelled, UDEError
 
 ModelFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+Known = tuple[torch.Tensor, torch.Tensor]  # (clean values (B, T, D), bool mask broadcasting to them)
 PREDICTIONS = ("epsilon", "sample", "v")
 SamplingCancelled = Cancelled  # raised when the caller's cancel() returns True
 
@@ -110,10 +116,22 @@ class GaussianDiffusion:
             return (x_t - a * out) / s, out
         return s * x_t + a * out, a * x_t - s * out
 
+    def _predict(self, model_fn: ModelFn, x_t: torch.Tensor, t: torch.Tensor,
+                 known: Known | None) -> tuple[torch.Tensor, torch.Tensor]:
+        """(eps, x0) at steps t, with the known channels imputed."""
+        eps, x0 = self.eps_and_x0(model_fn(x_t, t), x_t, t)
+        if known is None:
+            return eps, x0
+        values, mask = known
+        x0 = torch.where(mask.to(x0.device), values.to(x0), x0)
+        a, s = self._at(self.alpha_bar.sqrt(), t, x_t), self._at((1 - self.alpha_bar).sqrt(), t, x_t)
+        return (x_t - a * x0) / s, x0
+
     # samplers --------------------------------------------------------------------------
     def ddpm_sample(self, model_fn: ModelFn, shape, generator=None, device=None, dtype=torch.float32,
                     progress: Callable[[int, int], None] | None = None,
-                    cancel: Callable[[], bool] | None = None, x_T: torch.Tensor | None = None) -> torch.Tensor:
+                    cancel: Callable[[], bool] | None = None, x_T: torch.Tensor | None = None,
+                    known: Known | None = None) -> torch.Tensor:
         """Ancestral sampling over all steps with the fixed-small variance."""
         x = torch.randn(shape, generator=generator, device=device, dtype=dtype) if x_T is None else x_T.clone()
         total = self.num_steps
@@ -121,7 +139,7 @@ class GaussianDiffusion:
             if cancel is not None and cancel():
                 raise SamplingCancelled("generation cancelled")
             t = torch.full((x.shape[0],), step, dtype=torch.long, device=x.device)
-            eps, _ = self.eps_and_x0(model_fn(x, t), x, t)
+            eps, _ = self._predict(model_fn, x, t, known)
             beta, ab = float(self.betas[step]), float(self.alpha_bar[step])
             x = (x - beta / math.sqrt(1 - ab) * eps) / math.sqrt(1 - beta)
             if step > 0:
@@ -141,7 +159,8 @@ class GaussianDiffusion:
 
     def ddim_sample(self, model_fn: ModelFn, shape, steps: int = 50, eta: float = 0.0, generator=None,
                     device=None, dtype=torch.float32, progress: Callable[[int, int], None] | None = None,
-                    cancel: Callable[[], bool] | None = None, x_T: torch.Tensor | None = None) -> torch.Tensor:
+                    cancel: Callable[[], bool] | None = None, x_T: torch.Tensor | None = None,
+                    known: Known | None = None) -> torch.Tensor:
         """DDIM (Song et al. 2021); eta = 0 deterministic, eta = 1 DDPM-like noise."""
         x = torch.randn(shape, generator=generator, device=device, dtype=dtype) if x_T is None else x_T.clone()
         ts = self.ddim_timesteps(steps)[::-1]
@@ -149,7 +168,7 @@ class GaussianDiffusion:
             if cancel is not None and cancel():
                 raise SamplingCancelled("generation cancelled")
             t = torch.full((x.shape[0],), step, dtype=torch.long, device=x.device)
-            eps, x0 = self.eps_and_x0(model_fn(x, t), x, t)
+            eps, x0 = self._predict(model_fn, x, t, known)
             ab = float(self.alpha_bar[step])
             ab_prev = float(self.alpha_bar[ts[i + 1]]) if i + 1 < len(ts) else 1.0
             sigma = eta * math.sqrt((1 - ab_prev) / (1 - ab) * (1 - ab / ab_prev))

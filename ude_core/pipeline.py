@@ -281,6 +281,10 @@ class UDEPipeline:
             dmd, diffusion = self.bundle.dmd, self.bundle.diffusion()
             shape = (tokens.shape[0], tokens.shape[1] * self.config.downsample, self.config.frame_dim)
             common = dict(generator=ctx.generator, cancel=ctx.cancel)
+            if self.config.dmd.vq_root:
+                root = torch.zeros(self.config.frame_dim, dtype=torch.bool)
+                root[:feats.ROOT_CHANNELS] = True
+                common["known"] = (self.bundle.vq.decode(tokens), root)
             # no steps asked for: the model's own sampler; all steps asked for: full DDPM
             steps = o.steps or self.config.dmd.sample_steps
             if steps >= diffusion.num_steps or (o.steps is None and self.config.dmd.sampler == "ddpm"):
