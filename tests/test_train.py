@@ -228,6 +228,24 @@ def test_utt_resume_matches_an_uninterrupted_run(trained, data, minilm, tmp_path
     np.testing.assert_allclose([float(r["loss"]) for r in b], [float(r["loss"]) for r in a], rtol=1e-4)
 
 
+def test_a_checkpoint_from_before_a_config_setting_existed_resumes(data, config_file, tmp_path):
+    kw = dict(config=str(config_file), steps=3, ckpt_every=100)
+    T.train(opts("vq", data, tmp_path, stop_after=1, **kw))
+    state = tmp_path / "train/vq/state.json"
+    doc = json.loads(state.read_text())
+    assert doc["config"]["top_k"] == 0  # the setting's default: absent in an older checkpoint
+    del doc["config"]["top_k"]
+    state.write_text(json.dumps(doc))
+    assert T.train(opts("vq", data, tmp_path, **kw))["step"] == 3
+    T.train(opts("vq", data, tmp_path / "b", stop_after=1, **kw))
+    state = tmp_path / "b/train/vq/state.json"
+    doc = json.loads(state.read_text())
+    doc["config"]["top_k"] = 5
+    state.write_text(json.dumps(doc))
+    with pytest.raises(UDEError, match="made with another config; use --fresh"):
+        T.train(opts("vq", data, tmp_path / "b", **kw))
+
+
 def test_state_keeps_the_recipe_and_a_resume_with_another_is_pointed_out(data, config_file, tmp_path, capsys):
     kw = dict(config=str(config_file), steps=4)
     T.train(opts("vq", data, tmp_path, stop_after=2, **kw))

@@ -1009,6 +1009,17 @@ def _init_from(run, st, folder: str) -> bool:
     return loaded
 
 
+def _same_config(saved, cfg) -> bool:
+    """A checkpoint's config against this run's UDEConfig, read back so that settings added
+    since it was written (absent there, at their defaults here) do not count as a change."""
+    from .config import UDEConfig
+
+    try:
+        return UDEConfig.from_dict(saved) == cfg
+    except UDEError:
+        return False
+
+
 def _load_checkpoint(run, st, extra: dict) -> tuple[int, float]:
     """Restore the stage from state.json; returns (step, elapsed seconds)."""
     import torch
@@ -1019,7 +1030,7 @@ def _load_checkpoint(run, st, extra: dict) -> tuple[int, float]:
         doc = json.loads(file.read_text(encoding="utf-8"))
     except (OSError, json.JSONDecodeError) as e:
         raise UDEError(f"{file}: unreadable checkpoint state ({e}); use --fresh") from e
-    if doc.get("config") != run.cfg.to_dict():
+    if not _same_config(doc.get("config"), run.cfg):
         raise UDEError(f"the {run.opts.stage} checkpoint in {run.dir} was made with another config; use --fresh")
     for k, v in extra.items():
         if doc.get(k) != v:
