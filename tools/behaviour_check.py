@@ -12,8 +12,11 @@ phrasing. For music it renders two songs, each at three tempos, with seeds not u
 training, and measures the motion's pace, joint speed and Beat Align Score with the
 pipeline's beat sync (with and without its accent) and without it, and how pace and
 speed scale with the tempo. With --data it also sends real walking, running and walking
-backwards through the VQ alone (can the tokens hold the direction?) and scores the data's
-own music pairs with the pace test (what a motion that follows the tempo reaches).
+backwards through the VQ alone (can the tokens hold the direction?), scores the data's
+own music pairs with the pace test (what a motion that follows the tempo reaches), and
+generates two unseen paraphrases of each of ten kinds of motion and lets the evaluator
+(assets/evaluator) say which of the ten kinds each motion is, with the same reading of the
+real test clips of those kinds as its yardstick.
 """
 
 from __future__ import annotations
@@ -45,6 +48,19 @@ CONTRASTS = {
     "direction_seen": ("a person walks forward", "a person walks backwards"),
 }
 BACKWARDS = -0.3  # metres of forward travel in 4 s below which a sample walked backwards
+# Bandai kinds, each with two phrasings that the training texts do not use
+PARAPHRASES = {
+    "walk": ("someone strolls across the floor", "a man ambles along at an easy pace"),
+    "run": ("a woman hurries along at a jog", "someone races ahead as fast as possible"),
+    "walk-back": ("the person moves back a few steps", "someone retreats slowly"),
+    "bow": ("a man bends at the waist to greet someone", "someone gives a respectful bow"),
+    "bye": ("a girl says farewell with her hand", "someone bids goodbye with a wave"),
+    "punch": ("a boxer jabs at the air", "someone hits out with his fists"),
+    "kick": ("a fighter strikes out with his foot", "someone swings a leg to hit something"),
+    "raise-up-both-hands": ("someone holds both arms over the head", "a person stretches both hands up high"),
+    "dance-short": ("someone grooves to a beat", "a woman moves her body to the rhythm"),
+    "slash": ("a knight swings his blade", "someone cuts at the air with a katana"),
+}
 
 
 def wrist_rise(m) -> tuple[float, float]:
@@ -160,6 +176,42 @@ def run_round_trip(pipe, ds, kinds=("walk-back", "walk", "run"), seconds: float 
     return out
 
 
+def run_paraphrases(pipe, ds, samples: int, seconds: float = 4.0, sampling=None, evaluator=None) -> dict:
+    """Share of the motions made from PARAPHRASES that the evaluator reads as the kind asked
+    for: each kind's prototype is the mean of its training texts' embeddings, and a motion
+    is the kind whose prototype is nearest. `real_test` is that reading on real clips."""
+    from ude_core.evaluator import dataset_joints, load_evaluator
+
+    ev = load_evaluator(evaluator or ROOT / "assets" / "evaluator")
+    kinds = list(PARAPHRASES)
+    protos = []
+    for kind in kinds:
+        texts = sorted({t for c in ds.split("train") if c.tags.get("content") == kind for t in c.texts})
+        if not texts:
+            raise SystemExit(f"behaviour_check: dataset {ds.root} has no training clip of kind {kind!r}")
+        e = ev.encode_texts(texts).mean(0)
+        protos.append(e / np.linalg.norm(e))
+    protos = np.stack(protos)
+
+    def read(joints):
+        emb = ev.encode_motions([metrics.canonical_joints(j) for j in joints], pipe.config.fps)
+        return (emb @ protos.T).argmax(1)
+
+    real = [(dataset_joints(ds, c)[:int(seconds * pipe.config.fps)], kinds.index(c.tags["content"]))
+            for c in ds.split("test") if c.tags.get("content") in PARAPHRASES]
+    out = {"samples_per_prompt": samples,
+           "real_test": round(float(np.mean(read([j for j, _ in real]) == [k for _, k in real])), 3)}
+    hits = {}
+    for i, kind in enumerate(kinds):
+        opts = Options(seed=5, samples=samples, **(sampling or {}))
+        motions = [m for prompt in PARAPHRASES[kind]
+                   for m in pipe.generate([Segment("text", prompt=prompt, seconds=seconds)], opts)]
+        hits[kind] = round(float(np.mean(read([m.joints() for m in motions]) == i)), 3)
+    out["kinds"] = hits
+    out["share"] = round(float(np.mean(list(hits.values()))), 3)
+    return out
+
+
 def run_music(pipe, samples: int, seconds: float = 12.0, sampling=None) -> dict:
     """One song per genre rendered at three tempos with the same seed (so only the tempo
     changes), all outside the data build's seeds. Per song: the Beat Align Score (and
@@ -255,6 +307,7 @@ def main(argv=None) -> int:
         result["text"] = run_text(pipe, a.samples, decoder=a.decoder, sampling=sampling)
         if ds is not None:
             result["text"]["vq_round_trip"] = run_round_trip(pipe, ds)
+            result["text"]["paraphrases"] = run_paraphrases(pipe, ds, a.samples, sampling=sampling)
     if not a.text_only:
         result["music"] = run_music(pipe, a.samples, sampling=sampling)
         if ds is not None:
