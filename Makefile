@@ -19,7 +19,7 @@ test: setup
 	$(PY) -m pytest tests
 
 demo: setup
-	$(PY) -m ude_core.demo
+	$(PY) -m ude_research.demo
 
 clean:
 	rm -rf .venv

@@ -6,7 +6,7 @@ import pytest
 sf = pytest.importorskip("soundfile")
 librosa = pytest.importorskip("librosa")
 
-from ude_core import audio as A
+from ude_core.conditions import audio as A
 from ude_core.errors import UDEError
 
 SR = A.SAMPLE_RATE

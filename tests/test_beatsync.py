@@ -3,12 +3,12 @@
 import numpy as np
 import pytest
 
-from ude_core import beatsync
-from ude_core.audio import BEAT_COLUMN, ONSET_COLUMN, TEMPOGRAM_COLUMNS
+from ude_core.post import beatsync
+from ude_core.conditions.audio import BEAT_COLUMN, ONSET_COLUMN, TEMPOGRAM_COLUMNS
 from ude_core.errors import UDEError
-from ude_core.job import Options, Segment, parse_job_text
-from ude_core.motion import KIND_AUDIO, KIND_TEXT, Motion
-from ude_core.music import motion_bas, motion_beat_times, natural_tempo
+from ude_core.inference.job import Options, Segment, parse_job_text
+from ude_core.motion.motion import KIND_AUDIO, KIND_TEXT, Motion
+from ude_core.motion.beats import motion_bas, motion_beat_times, natural_tempo
 from test_pipeline import model_dir, pipe, song  # noqa: F401  (shared fixtures: a random model, 10.5 s of 120 BPM)
 
 

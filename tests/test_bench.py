@@ -7,15 +7,15 @@ import numpy as np
 import pytest
 import torch
 
-from ude_core import audio as au
-from ude_core import bench
-from ude_core.bundle import Bundle, build_modules
+from ude_core.conditions import audio as au
+from ude_research import bench
+from ude_core.models.bundle import Bundle, build_modules
 from ude_core.cli import main
-from ude_core.config import MATEConfig, UTTConfig
-from ude_core.job import Options, Segment
-from ude_core.mate import MATE
-from ude_core.pipeline import UDEPipeline
-from ude_core.utt import UTT, audio_slots
+from ude_core.models.config import MATEConfig, UTTConfig
+from ude_core.inference.job import Options, Segment
+from ude_core.models.mate import MATE
+from ude_core.inference.pipeline import UDEPipeline
+from ude_core.models.utt import UTT, audio_slots
 
 
 @pytest.fixture(scope="module")

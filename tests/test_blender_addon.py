@@ -13,8 +13,9 @@ import test_blender_support as tb
 bpy = pytest.importorskip("bpy")
 
 import ude_blender  # noqa: E402
-from ude_blender import apply as ap  # noqa: E402
-from ude_blender import blender_rig, keys, ops, retarget, timeline  # noqa: E402
+from ude_blender import apply as ap
+from ude_blender import blender_rig, keys, ops
+from ude_blender.pure import rig_retarget as retarget, timeline
 
 
 from test_blender_support import addon, fake  # noqa: E402,F401  (shared fixtures)
@@ -285,7 +286,7 @@ def channels_at(channels, bone, i):
 
 def fake_smpl_model(path):
     """An SMPL-format model file (smplx's npz layout) with a tiny body: the stand-in's."""
-    from ude_blender import smpl_rig
+    from ude_blender.pure import smpl_rig
 
     heads, tails = smpl_rig.bone_layout()
     body = smpl_rig.stand_in_body(heads, tails)

@@ -16,7 +16,7 @@ import test_blender_support as tb
 bpy = pytest.importorskip("bpy")
 
 import ude_blender  # noqa: E402
-from ude_blender import keys, sequencer  # noqa: E402
+from ude_blender import keys, sequencer
 
 
 from test_blender_support import addon, fake  # noqa: E402,F401  (shared fixtures)

@@ -15,7 +15,7 @@ import test_blender_support as tb
 
 bpy = pytest.importorskip("bpy")
 
-from ude_blender import batch, keys  # noqa: E402
+from ude_blender import batch, keys
 
 ROOT = Path(__file__).resolve().parents[1]
 

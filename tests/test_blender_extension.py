@@ -23,7 +23,7 @@ bpy.ops.extensions.package_install_files(filepath={zip!r}, repo="user_default", 
 pkg = "bl_ext.user_default.ude_blender"
 assert pkg in bpy.context.preferences.addons, "not enabled"
 mod = sys.modules[pkg]
-engine, mapping, prefs = (sys.modules[pkg + "." + n] for n in ("engine", "mapping", "prefs"))
+engine, mapping, prefs = (sys.modules[pkg + "." + n] for n in ("pure.engine", "pure.mapping", "prefs"))
 assert engine.core.__name__ == pkg + ".ude_core", engine.core.__name__
 assert mapping.bundled_dir().is_dir() and len(mapping.load_presets(mapping.bundled_dir())) >= 8
 assert prefs.get(bpy.context) is not None
@@ -72,7 +72,7 @@ def test_pip_command_installs_into_the_user_folder_and_keeps_blenders_numpy(tmp_
 
 def test_install_progress_and_failure_are_reported(tmp_path):
     import ude_blender.prefs as prefs
-    from ude_blender.worker import Job
+    from ude_blender.pure.worker import Job
 
     fake_pip = [sys.executable, "-c", "print('Collecting torch'); print('Collecting numpy'); "
                 "print('Installing collected packages: torch'); import sys; sys.exit({code})",

@@ -14,11 +14,12 @@ from test_contacts import walk_motion
 bpy = pytest.importorskip("bpy")
 
 import ude_blender  # noqa: E402
-from ude_blender import apply as ap  # noqa: E402
-from ude_blender import keys, mapping as mp, ops, timeline  # noqa: E402
-from ude_core.cleanup import clean_motion  # noqa: E402
-from ude_core.contacts import CONTACT_NAMES  # noqa: E402
-from ude_core.job import Options  # noqa: E402
+from ude_blender import apply as ap
+from ude_blender import keys, ops
+from ude_blender.pure import mapping as mp, timeline
+from ude_core.post.cleanup import clean_motion  # noqa: E402
+from ude_core.motion.contacts import CONTACT_NAMES  # noqa: E402
+from ude_core.inference.job import Options  # noqa: E402
 
 FPS = 24
 HOLD = 1e-3  # metres: a planted foot moves less than this over its contact span
@@ -38,7 +39,7 @@ class WalkPipeline(tb.FakePipeline):
 
 @pytest.fixture()
 def walk(monkeypatch):
-    from ude_blender import engine
+    from ude_blender.pure import engine
 
     bpy.ops.wm.read_factory_settings(use_empty=True)
     ude_blender.register()
@@ -81,7 +82,7 @@ def foot_spread(obj, bones: dict[str, str], frames, contacts) -> float:
         scene.frame_set(int(f))
         pos[i] = [np.array(obj.matrix_world @ obj.pose.bones[n].head) for n in names]
     worst = 0.0
-    from ude_core.contacts import spans
+    from ude_core.motion.contacts import spans
 
     for k in range(4):
         for s, e in spans(contacts[:, k]):

@@ -8,12 +8,12 @@ import time
 import numpy as np
 import pytest
 
-from ude_blender import mapping as mp
-from ude_blender import retarget, smpl_rig, timeline, worker
-from ude_core import rotations as rot
+from ude_blender.pure import mapping as mp
+from ude_blender.pure import rig_retarget as retarget, smpl_rig, timeline, worker
+from ude_core.motion import rotations as rot
 from ude_core.errors import UDEError
-from ude_core.motion import Motion
-from ude_core.skeleton import JOINT_NAMES, PARENTS, Skeleton, forward_kinematics
+from ude_core.motion.motion import Motion
+from ude_core.motion.skeleton import JOINT_NAMES, PARENTS, Skeleton, forward_kinematics
 
 PRESETS = mp.load_presets(mp.bundled_dir())
 

@@ -16,7 +16,8 @@ import test_blender_support as tb
 bpy = pytest.importorskip("bpy")
 
 import ude_blender  # noqa: E402
-from ude_blender import engine, keys, ops  # noqa: E402
+from ude_blender.pure import engine
+from ude_blender import keys, ops
 
 
 from test_blender_support import addon, fake  # noqa: E402,F401  (shared fixtures)
@@ -212,7 +213,7 @@ def test_bones_renamed_while_generating(fake):
 
 
 def test_the_truncation_warning_reaches_the_user(fake, monkeypatch):
-    from ude_core import text as T
+    from ude_core.conditions import text as T
 
     real = fake.generate
 
@@ -231,7 +232,7 @@ def test_the_truncation_warning_reaches_the_user(fake, monkeypatch):
 
 def test_the_batch_prints_the_truncation_warning(fake, monkeypatch, tmp_path, capsys):
     from ude_blender import batch
-    from ude_core import text as T
+    from ude_core.conditions import text as T
 
     real = fake.generate
 
@@ -282,8 +283,8 @@ def test_repeated_generations_do_not_grow_memory(addon, monkeypatch, tmp_path):
     if not os.path.exists("/proc/self/statm"):
         pytest.skip("needs /proc to read the memory in use")
     import test_reliability as tr
-    from ude_core import text as T
-    from ude_core.pipeline import UDEPipeline
+    from ude_core.conditions import text as T
+    from ude_core.inference.pipeline import UDEPipeline
 
     bpy.ops.wm.read_factory_settings(use_empty=True)
     monkeypatch.setattr(T, "load_text_encoder", lambda encoder_id, weights=None: tr.WordEncoder())

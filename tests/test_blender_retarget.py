@@ -17,7 +17,8 @@ import test_blender_support as tb
 bpy = pytest.importorskip("bpy")
 
 import ude_blender  # noqa: E402
-from ude_blender import ops, timeline  # noqa: E402
+from ude_blender import ops
+from ude_blender.pure import timeline
 
 MAX_DEGREES = 2.0  # "within a few degrees"; the maths is exact, so it is far below this
 

@@ -15,8 +15,9 @@ import test_blender_support as tb
 bpy = pytest.importorskip("bpy")
 
 import ude_blender  # noqa: E402
-from ude_blender import apply as ap  # noqa: E402
-from ude_blender import keys, mapping as mp, ops, timeline  # noqa: E402
+from ude_blender import apply as ap
+from ude_blender import keys, ops
+from ude_blender.pure import mapping as mp, timeline
 
 
 @pytest.fixture(scope="module")

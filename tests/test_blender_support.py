@@ -1,6 +1,6 @@
 """Shared helpers for the add-on's tests (a stand-in pipeline, test rigs), and their own checks.
 
-The stand-in pipeline keeps the engine's contract (ude_core.pipeline.UDEPipeline.generate):
+The stand-in pipeline keeps the engine's contract (ude_core.inference.pipeline.UDEPipeline.generate):
 20 fps Motions whose segments give [start, end, kind] in motion frames, a text segment
 lasting its seconds, an audio segment exactly (end - start) seconds rounded down to 4 frames.
 """
@@ -17,8 +17,8 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 bpy = pytest.importorskip("bpy")
 
 from ude_core.errors import UDEError  # noqa: E402
-from ude_core.motion import Motion  # noqa: E402
-from ude_core.skeleton import JOINT_NAMES, PARENTS, pelvis_height  # noqa: E402
+from ude_core.motion.motion import Motion  # noqa: E402
+from ude_core.motion.skeleton import JOINT_NAMES, PARENTS, pelvis_height  # noqa: E402
 
 PARENTS_OR_SELF = [p if p >= 0 else 0 for p in PARENTS]
 
@@ -124,7 +124,7 @@ class Cancelled(UDEError):
 
 
 def use_fake_pipeline(monkeypatch, delay: float = 0.0) -> FakePipeline:
-    from ude_blender import engine
+    from ude_blender.pure import engine
 
     fake = FakePipeline(delay)
     engine.forget_pipelines()
@@ -145,9 +145,10 @@ def mixamo_apose(prefix: str = "mixamorig:", name: str = "Mixamo", seed: int = 3
     """A Mixamo-named armature as an FBX import leaves it: Y up inside, centimetres, the
     object turned 90 degrees about X and scaled 0.01; arms in an A-pose (45 degrees down),
     legs slightly apart, longer limbs than SMPL, and random bone rolls."""
-    from ude_blender import blender_rig, smpl_rig
-    from ude_core import rotations as rot
-    from ude_core.skeleton import PARENTS
+    from ude_blender import blender_rig
+    from ude_blender.pure import smpl_rig
+    from ude_core.motion import rotations as rot
+    from ude_core.motion.skeleton import PARENTS
 
     joints = smpl_rig.rest_joints() * 1.15  # Y up, metres
     down = {"L": rot.axis_angle_to_matrix(np.array([0, 0, -np.pi / 4])),
@@ -185,9 +186,9 @@ def mixamo_apose(prefix: str = "mixamorig:", name: str = "Mixamo", seed: int = 3
 
 def limb_errors(obj, bones: dict[str, str], motion, frames, times, skip=()) -> np.ndarray:
     """Angles (degrees) between each limb's world direction on the rig and on SMPL."""
-    from ude_blender import retarget
-    from ude_core import rotations as rot
-    from ude_core.skeleton import Skeleton, forward_kinematics
+    from ude_blender.pure import rig_retarget as retarget
+    from ude_core.motion import rotations as rot
+    from ude_core.motion.skeleton import Skeleton, forward_kinematics
 
     trans, poses = motion.sample_at(times)
     pos, _ = forward_kinematics(rot.axis_angle_to_matrix(poses), trans, Skeleton().offsets)
@@ -226,7 +227,7 @@ def make_wav(path, seconds: float, sr: int = 22050, clicks=()):
 # --- checks of the helpers themselves ---------------------------------------------------
 
 def test_fake_pipeline_keeps_the_engine_contract(tmp_path):
-    from ude_core.job import Options, Segment
+    from ude_core.inference.job import Options, Segment
 
     wav = make_wav(tmp_path / "a.wav", 3.3)
     segs = [Segment("text", prompt="wave", seconds=2.0), Segment("audio", path=wav, start=0.5, end=2.95)]

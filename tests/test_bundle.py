@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 import torch
 
-from ude_core.bundle import (AUDIO_STD, STATS_MEAN, STATS_STD, build_module, build_modules, count_parameters,
+from ude_core.models.bundle import (AUDIO_STD, STATS_MEAN, STATS_STD, build_module, build_modules, count_parameters,
                              init_bundle, load_bundle, save_bundle)
-from ude_core.config import (DMDConfig, MATEConfig, UDEConfig, UTTConfig, VQConfig, config_by_name,
+from ude_core.models.config import (DMDConfig, MATEConfig, UDEConfig, UTTConfig, VQConfig, config_by_name,
                              default_config, paper_config)
 from ude_core.errors import UDEError
 

@@ -5,8 +5,8 @@ import time
 import numpy as np
 import pytest
 
-from ude_core import rotations as rot
-from ude_core.bvh import BVH, bvh_to_text, dfs_order, parse_bvh, read_bvh, write_bvh
+from ude_core.motion import rotations as rot
+from ude_core.io.bvh import BVH, bvh_to_text, dfs_order, parse_bvh, read_bvh, write_bvh
 from ude_core.errors import UDEError
 
 POS = ("Xposition", "Yposition", "Zposition")

@@ -5,9 +5,9 @@ import pytest
 
 bpy = pytest.importorskip("bpy", reason="bpy (the Blender module) is not installed")
 
-from ude_core.bvh import parse_bvh, read_bvh, write_bvh  # noqa: E402
-from ude_core.motion import Motion  # noqa: E402
-from ude_core.retarget import motion_to_bvh  # noqa: E402
+from ude_core.io.bvh import parse_bvh, read_bvh, write_bvh  # noqa: E402
+from ude_core.motion.motion import Motion  # noqa: E402
+from ude_core.io.bvh_to_smpl import motion_to_bvh  # noqa: E402
 
 MM = 1e-3
 

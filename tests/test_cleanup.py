@@ -1,4 +1,4 @@
-"""Planted feet: foot locking, two-bone IK and grounding (ude_core.cleanup), its switch,
+"""Planted feet: foot locking, two-bone IK and grounding (ude_core.post.cleanup), its switch,
 and the foot metrics."""
 
 from __future__ import annotations
@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 
 from test_contacts import walk_motion
-from ude_core import metrics
-from ude_core.cleanup import CleanupConfig, clean_motion, plant_feet, two_bone_ik
-from ude_core.contacts import CONTACT_JOINTS, ground_level, spans
-from ude_core.job import Options, parse_job_text
+from ude_research.eval import metrics
+from ude_core.post.cleanup import CleanupConfig, clean_motion, plant_feet, two_bone_ik
+from ude_core.motion.contacts import CONTACT_JOINTS, ground_level, spans
+from ude_core.inference.job import Options, parse_job_text
 
 LEG_JOINTS = (1, 2, 4, 5, 7, 8, 10, 11)
 UPPER = [j for j in range(24) if j not in LEG_JOINTS and j != 0]
@@ -165,10 +165,10 @@ def test_switch_in_options_job_files_and_cli():
 
 
 def test_pipeline_applies_the_switch(tmp_path):
-    from ude_core.bundle import init_bundle
-    from ude_core.config import default_config
-    from ude_core.job import Segment
-    from ude_core.pipeline import UDEPipeline
+    from ude_core.models.bundle import init_bundle
+    from ude_core.models.config import default_config
+    from ude_core.inference.job import Segment
+    from ude_core.inference.pipeline import UDEPipeline
 
     init_bundle(tmp_path / "ude", default_config(), seed=0)
     pipe = UDEPipeline.load(tmp_path / "ude")

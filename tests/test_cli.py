@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from ude_core.cli import main
-from ude_core.motion import Motion
+from ude_core.motion.motion import Motion
 
 
 def run(capsys, *args):

@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from ude_core.contacts import (CONTACT_NAMES, ContactConfig, detect_contacts, estimate_floor,
+from ude_core.motion.contacts import (CONTACT_NAMES, ContactConfig, detect_contacts, estimate_floor,
                                resample_contacts, spans)
-from ude_core.motion import Motion
-from ude_core.skeleton import Skeleton, joints_from_poses
+from ude_core.motion.motion import Motion
+from ude_core.motion.skeleton import Skeleton, joints_from_poses
 
 PERIOD, STANCE = 1.2, 0.6  # seconds per stride; share of it a foot is down
 

@@ -8,9 +8,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ude_core import data as D
+from ude_research.data import build as D
+from ude_research.data import convert, sources, splits
+from ude_research.data import texts as TX
 from ude_core.errors import UDEError
-from ude_core.motion import Motion
+from ude_core.motion.motion import Motion
 
 SET1_CONTENTS = ("walk run dash walk-back walk-left walk-right bow bye guide byebye respond call punch kick "
                  "slash dance-long dance-short").split()
@@ -28,26 +30,26 @@ def test_every_bandai_label_maps_to_english(contents, styles):
     rng = np.random.default_rng(0)
     for content in contents:
         for style in styles:
-            texts = D.bandai_texts(content, style, rng)
-            assert set(texts) == set(D.TEMPLATES)
+            texts = TX.bandai_texts(content, style, rng)
+            assert set(texts) == set(TX.TEMPLATES)
             for t in texts.values():
                 assert t and t == t.strip() and "  " not in t and "{" not in t
                 # No raw label spellings leak into the English.
                 assert not re.search(r"chimpira|not-confident|masculinity|childish energy-|[a-z]+-[a-z]+-", t), t
                 assert "-" not in t.replace("self-assured", "").replace("musical-theatre", "") \
                     .replace("worn-out", "").replace("cartwheel", ""), t
-    giant = " ".join(D.bandai_texts("walk", "giant", rng).values())
-    thug = " ".join(D.bandai_texts("walk", "chimpira", rng).values())
+    giant = " ".join(TX.bandai_texts("walk", "giant", rng).values())
+    thug = " ".join(TX.bandai_texts("walk", "chimpira", rng).values())
     assert "heavy giant" in giant or "lumbering giant" in giant
     assert "thug" in thug or "punk" in thug
 
 
 def test_style_and_content_words_appear():
     rng = np.random.default_rng(1)
-    texts = D.bandai_texts("wave-right-hand", "elderly", rng)
+    texts = TX.bandai_texts("wave-right-hand", "elderly", rng)
     assert all("right hand" in t or "right arm" in t for t in texts.values())
     assert any(w in texts["people_verb"] for w in ("elderly", "old"))
-    texts = D.bandai_texts("walk-back", "tired", rng)
+    texts = TX.bandai_texts("walk-back", "tired", rng)
     assert all("backwards" in t or "backs away" in t for t in texts.values())
 
 
@@ -57,12 +59,12 @@ def test_side_words_only_where_the_motion_has_a_side():
         if "left" in content or "right" in content:
             continue
         for style in ("normal", "happy"):
-            for t in D.bandai_texts(content, style, rng).values():
+            for t in TX.bandai_texts(content, style, rng).values():
                 assert not re.search(r"\b(left|right)\b", t), (content, t)
-    with_side = D.bandai_texts("bye", "normal", rng, side="left")
+    with_side = TX.bandai_texts("bye", "normal", rng, side="left")
     assert any("left hand" in t for t in with_side.values())
     with pytest.raises(UDEError):
-        D.bandai_texts("moonwalk", "normal", rng)
+        TX.bandai_texts("moonwalk", "normal", rng)
 
 
 @pytest.mark.parametrize("desc,expected", [
@@ -85,34 +87,34 @@ def test_side_words_only_where_the_motion_has_a_side():
     ("swordplay", "does swordplay"),
 ])
 def test_cmu_descriptions_become_sentences(desc, expected):
-    assert D.cmu_sentence(desc) == expected
+    assert TX.cmu_sentence(desc) == expected
 
 
 def test_cmu_texts_and_held_out_phrasings():
-    texts = D.cmu_texts("dance - sideways arabesque, turn step, folding arms")
+    texts = TX.cmu_texts("dance - sideways arabesque, turn step, folding arms")
     assert texts["cmu_person"] == "a person dances: a sideways arabesque, a turn step, then folds their arms"
-    train, held = D.split_texts(texts, "train")
+    train, held = TX.split_texts(texts, "train")
     assert held == [] and not any(t.startswith("the subject") for t in train)
-    val, held = D.split_texts(texts, "val")
+    val, held = TX.split_texts(texts, "val")
     assert held and all(h in val for h in held) and set(train) < set(val)
-    b = D.bandai_texts("walk", "sad", np.random.default_rng(0))
-    train, _ = D.split_texts(b, "train")
+    b = TX.bandai_texts("walk", "sad", np.random.default_rng(0))
+    train, _ = TX.split_texts(b, "train")
     assert not any(t.startswith(("a clip of", "in this clip")) for t in train)
 
 
 def test_cmu_sentence_never_fails_on_odd_input():
     for d in ("", "  ", "Punch_Sequence001", "a pulls b; b resists (2 subjects)", "walk, , run", "X - "):
-        assert isinstance(D.cmu_sentence(d), str) and D.cmu_sentence(d)
+        assert isinstance(TX.cmu_sentence(d), str) and TX.cmu_sentence(d)
 
 
 # --- frame rates, glitches, splits ------------------------------------------------------
 
 def test_cmu_frame_rate_rule():
     row = {"framerate": 120.0, "frames60": 171.0}
-    assert D.cmu_fps(row, 171, 60.0) == 60.0  # iclone: resampled to 60 fps
-    assert D.cmu_fps(row, 344, 120.0) == 120.0  # przestr: the capture rate
-    assert D.cmu_fps({"framerate": 120.0, "frames60": None}, 322, 30.0) == 120.0  # file claims 30
-    assert D.cmu_fps(None, 100, 30.0) == 30.0
+    assert sources.cmu_fps(row, 171, 60.0) == 60.0  # iclone: resampled to 60 fps
+    assert sources.cmu_fps(row, 344, 120.0) == 120.0  # przestr: the capture rate
+    assert sources.cmu_fps({"framerate": 120.0, "frames60": None}, 322, 30.0) == 120.0  # file claims 30
+    assert sources.cmu_fps(None, 100, 30.0) == 30.0
 
 
 def test_trim_glitches_cuts_ends_and_rejects_middle():
@@ -121,13 +123,13 @@ def test_trim_glitches_cuts_ends_and_rejects_middle():
     poses = np.zeros((100, 24, 3))
     bad = trans.copy()
     bad[0] += [2.5, 0, 0]  # a teleporting first frame
-    m, head, tail = D.trim_glitches(Motion(30, bad, poses))
+    m, head, tail = convert.trim_glitches(Motion(30, bad, poses))
     assert (head, tail) == (1, 0) and m.num_frames == 99
     mid = trans.copy()
     mid[50:] += [2.5, 0, 0]
     with pytest.raises(UDEError, match="root jumps"):
-        D.trim_glitches(Motion(30, mid, poses))
-    m, head, tail = D.trim_glitches(Motion(30, trans, poses))
+        convert.trim_glitches(Motion(30, mid, poses))
+    m, head, tail = convert.trim_glitches(Motion(30, trans, poses))
     assert (head, tail) == (0, 0)
 
 
@@ -140,27 +142,27 @@ def test_trim_glitches_cuts_the_calibration_t_pose_blend():
     down = np.linspace(1.3, 1.3, n)
     down[:5] = np.linspace(0.0, 1.3, 5)
     poses[:, 16, 2], poses[:, 17, 2] = -down, down  # shoulders lower the arms
-    m, head, tail = D.trim_glitches(Motion(120, trans, poses))
+    m, head, tail = convert.trim_glitches(Motion(120, trans, poses))
     assert head == 4 and tail == 0 and m.num_frames == n - 4
     # the same arm movement over half a second is a person moving, not a glitch
     slow = np.linspace(1.3, 1.3, n)
     slow[:60] = np.linspace(0.0, 1.3, 60)
     poses[:, 16, 2], poses[:, 17, 2] = -slow, slow
-    assert D.trim_glitches(Motion(120, trans, poses))[1:] == (0, 0)
+    assert convert.trim_glitches(Motion(120, trans, poses))[1:] == (0, 0)
 
 
 def test_split_is_stratified_deterministic_and_kept():
     strata = {f"a{i:03d}": "walk" for i in range(200)} | {f"b{i:02d}": "bow" for i in range(15)} | {"c0": "kick"}
-    s1 = D.assign_splits(strata, seed=3)
-    assert s1 == D.assign_splits(strata, seed=3)
-    assert s1 != D.assign_splits(strata, seed=4)
+    s1 = splits.assign_splits(strata, seed=3)
+    assert s1 == splits.assign_splits(strata, seed=3)
+    assert s1 != splits.assign_splits(strata, seed=4)
     walk = [s1[n] for n in strata if strata[n] == "walk"]
     assert walk.count("val") == 15 and walk.count("test") == 15
     bow = [s1[n] for n in strata if strata[n] == "bow"]
     assert bow.count("val") == 1 and bow.count("test") == 1
     assert s1["c0"] == "train"  # a stratum too small to split stays in train
     moved = {"a000": "test" if s1["a000"] != "test" else "val"}
-    s2 = D.assign_splits(strata, seed=3, existing=moved)
+    s2 = splits.assign_splits(strata, seed=3, existing=moved)
     assert s2["a000"] == moved["a000"] and all(s2[n] == s1[n] for n in strata if n != "a000")
 
 
@@ -185,7 +187,7 @@ def _walk(fps, seconds, speed=1.2, seed=0, arm=0.0):
 
 
 def _write(motion, path):
-    from ude_core.retarget import save_bvh_motion
+    from ude_core.io.bvh_to_smpl import save_bvh_motion
 
     path.parent.mkdir(parents=True, exist_ok=True)
     save_bvh_motion(motion, path, unit="cm")
@@ -239,7 +241,7 @@ def test_build_reports_the_broken_file(built):
 
 
 def test_build_clips_mirrors_splits(built):
-    from ude_core.dataset import MotionDataset
+    from ude_research.data.dataset import MotionDataset
 
     out, report, _ = built
     ds = MotionDataset.load(out)
@@ -264,7 +266,7 @@ def test_build_clips_mirrors_splits(built):
 
 
 def test_build_mirror_swaps_sides(built):
-    from ude_core.dataset import MotionDataset
+    from ude_research.data.dataset import MotionDataset
 
     ds = MotionDataset.load(built[0])
     names = {c.name: c for c in ds.clips}
@@ -277,7 +279,7 @@ def test_build_mirror_swaps_sides(built):
 
 
 def test_build_music_pairs(built):
-    from ude_core.dataset import AUDIO_PER_FRAME, MotionDataset
+    from ude_research.data.dataset import AUDIO_PER_FRAME, MotionDataset
 
     out, report, _ = built
     ds = MotionDataset.load(out)

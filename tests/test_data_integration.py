@@ -18,9 +18,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ude_core import rotations as rot
-from ude_core.bvh import read_bvh
-from ude_core.retarget import bvh_to_motion, plan_retarget
+from ude_core.motion import rotations as rot
+from ude_core.io.bvh import read_bvh
+from ude_core.io.bvh_to_smpl import bvh_to_motion, plan_retarget
 
 DATA = Path(os.environ.get("UDE_DATA", "/work/shared/data"))
 CMU = DATA / "cmu-mocap-subset.tar.xz"

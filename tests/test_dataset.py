@@ -1,10 +1,10 @@
 import numpy as np
 import pytest
 
-from ude_core import features, rotations as rot
-from ude_core.dataset import Clip, MotionDataset, face_forward, stratum_weights
+from ude_core.motion import features, rotations as rot
+from ude_research.data.dataset import Clip, MotionDataset, face_forward, stratum_weights
 from ude_core.errors import UDEError
-from ude_core.motion import Motion
+from ude_core.motion.motion import Motion
 
 
 def turned_walk(yaw, t=40):
@@ -66,15 +66,15 @@ def test_stratum_weights_lift_rare_kinds():
 
 
 def test_pick_rows_draws_by_weight():
-    from ude_core.train import _pick_rows
+    from ude_research.train.tokens import pick_rows
 
     class Tok:  # two clips with one cached window each
         def rows(self, clip):
             return np.array([clip])
 
     rng = np.random.default_rng(0)
-    assert set(_pick_rows(Tok(), [0, 1], 200, rng, np.array([1.0, 0.0]))) == {0}
-    picks = _pick_rows(Tok(), [0, 1], 4000, rng, np.array([0.8, 0.2]))
+    assert set(pick_rows(Tok(), [0, 1], 200, rng, np.array([1.0, 0.0]))) == {0}
+    picks = pick_rows(Tok(), [0, 1], 4000, rng, np.array([0.8, 0.2]))
     assert np.mean(np.array(picks) == 1) == pytest.approx(0.2, abs=0.03)
 
 

@@ -5,9 +5,9 @@ import math
 import pytest
 import torch
 
-from ude_core.config import DMDConfig, default_config, paper_config
-from ude_core.diffusion import GaussianDiffusion, SamplingCancelled
-from ude_core.dmd import DMD
+from ude_core.models.config import DMDConfig, default_config, paper_config
+from ude_core.models.diffusion import GaussianDiffusion, SamplingCancelled
+from ude_core.models.dmd import DMD
 from ude_core.errors import UDEError
 
 D, K = 12, 32

@@ -15,9 +15,9 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
 
-from ude_core.bvh import CHANNEL_NAMES, parse_bvh, read_bvh
+from ude_core.io.bvh import CHANNEL_NAMES, parse_bvh, read_bvh
 from ude_core.errors import UDEError
-from ude_core.job import MAX_SECONDS, Options, load_job_file, parse_job_text
+from ude_core.inference.job import MAX_SECONDS, Options, load_job_file, parse_job_text
 
 FUZZ = settings(max_examples=250, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 

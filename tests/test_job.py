@@ -2,7 +2,7 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from ude_core.errors import UDEError
-from ude_core.job import Options, Segment, load_job_file, parse_job_text
+from ude_core.inference.job import Options, Segment, load_job_file, parse_job_text
 
 
 def test_single_job_at_top_level(tmp_path):

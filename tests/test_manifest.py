@@ -44,7 +44,7 @@ def test_built_extension_validates(tmp_path):
     r = _validate(zip_path)
     assert r.returncode == 0, r.stdout + r.stderr
     folder = build_extension.assemble(tmp_path / "ext")
-    assert (folder / "ude_core" / "motion.py").is_file()
+    assert (folder / "ude_core" / "motion" / "motion.py").is_file()
     r = _validate(folder)
     assert r.returncode == 0, r.stdout + r.stderr
 

@@ -4,11 +4,11 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from ude_core.config import MATEConfig, UTTConfig, default_config, paper_config
-from ude_core.discriminator import Discriminator, discriminator_loss, generator_loss
+from ude_core.models.config import MATEConfig, UTTConfig, default_config, paper_config
+from ude_core.models.discriminator import Discriminator, discriminator_loss, generator_loss
 from ude_core.errors import UDEError
-from ude_core.mate import MATE
-from ude_core.utt import UTT, filter_logits, sample_logits
+from ude_core.models.mate import MATE
+from ude_core.models.utt import UTT, filter_logits, sample_logits
 
 K, W = 32, 32
 
@@ -247,7 +247,7 @@ def test_discriminator_scores_patches_and_losses():
 
 # --- aligned audio (our addition) -------------------------------------------------------
 def test_audio_slots_average_each_tokens_frames():
-    from ude_core.utt import audio_slots
+    from ude_core.models.utt import audio_slots
 
     seq = torch.arange(2 * 25 * 3, dtype=torch.float32).view(2, 25, 3)
     slots = audio_slots(seq, 12)

@@ -1,11 +1,12 @@
-"""Metric functions (ude_core.metrics) on hand-made motions with known answers."""
+"""Metric functions (ude_research.eval.metrics) on hand-made motions with known answers."""
 
 import numpy as np
 import pytest
 
-from ude_core import metrics as M
+from ude_core.motion.beats import beat_align_score, motion_beats, music_beat_align_score, resample_joints
+from ude_research.eval import metrics as M
 from ude_core.errors import UDEError
-from ude_core.skeleton import joints_from_poses
+from ude_core.motion.skeleton import joints_from_poses
 
 FPS = 20
 
@@ -104,7 +105,7 @@ def test_geometric_relations_of_known_poses():
 
 def test_geometric_features_do_not_depend_on_frame_rate():
     a = M.geometric_features(bobbing(120, 40), FPS)
-    fine = M.resample_joints(bobbing(120, 40), FPS, 60)
+    fine = resample_joints(bobbing(120, 40), FPS, 60)
     b = M.geometric_features(fine, 60)
     assert np.abs(a - b).max() < 0.1
 
@@ -149,42 +150,42 @@ def test_diversity():
 # --- beat alignment ------------------------------------------------------------------------
 
 def test_beat_align_score_definition():
-    assert M.beat_align_score([10, 20, 30], [10, 20, 30]) == 1.0
-    assert M.beat_align_score([10], [13, 40]) == pytest.approx(np.exp(-9 / 18))
+    assert beat_align_score([10, 20, 30], [10, 20, 30]) == 1.0
+    assert beat_align_score([10], [13, 40]) == pytest.approx(np.exp(-9 / 18))
     # the mean runs over music beats: extra motion beats cost nothing, missed music beats do
-    assert M.beat_align_score([10, 20], [10, 15, 20, 25]) == 1.0
-    assert M.beat_align_score([10, 15, 20, 25], [10, 20]) == pytest.approx(0.5 + 0.5 * np.exp(-25 / 18))
-    assert M.beat_align_score([10], []) == 0.0
-    assert M.beat_align_score([], [10]) is None
+    assert beat_align_score([10, 20], [10, 15, 20, 25]) == 1.0
+    assert beat_align_score([10, 15, 20, 25], [10, 20]) == pytest.approx(0.5 + 0.5 * np.exp(-25 / 18))
+    assert beat_align_score([10], []) == 0.0
+    assert beat_align_score([], [10]) is None
 
 
 def test_motion_beats_are_the_pauses():
-    beats = M.motion_beats(bobbing(200, 40))
+    beats = motion_beats(bobbing(200, 40))
     # the body pauses at the top and at the bottom of each bob: every 20 frames
     inner = beats[(beats > 10) & (beats < 190)]
     np.testing.assert_array_equal(inner, np.arange(20, 190, 20))
-    assert len(M.motion_beats(body(100))) == 0  # no pause in a motion that never moves
+    assert len(motion_beats(body(100))) == 0  # no pause in a motion that never moves
 
 
 def test_bas_is_one_on_the_beat_and_low_off_it():
     joints = bobbing(200, 40)  # 20 fps: a pause every 20 frames = every second
     on = np.arange(60, 600, 60)  # music beats every second, in 60 fps audio frames
     off = on + 30  # half a beat later
-    assert M.music_beat_align_score(joints, FPS, on) > 0.95
-    assert M.music_beat_align_score(joints, FPS, off) < 0.05
+    assert music_beat_align_score(joints, FPS, on) > 0.95
+    assert music_beat_align_score(joints, FPS, off) < 0.05
     # at 20 fps the same motion and beats also agree
-    assert M.beat_align_score(on / 3, M.motion_beats(joints)) > 0.95
+    assert beat_align_score(on / 3, motion_beats(joints)) > 0.95
 
 
 def test_bas_ignores_music_beats_after_the_motion():
     joints = bobbing(100, 40)
     beats = np.array([60, 120, 2000, 3000])
-    assert M.music_beat_align_score(joints, FPS, beats) > 0.95
+    assert music_beat_align_score(joints, FPS, beats) > 0.95
 
 
 def test_resample_joints_keeps_time():
     j = bobbing(21, 10)
-    up = M.resample_joints(j, 20, 60)
+    up = resample_joints(j, 20, 60)
     assert len(up) == 61
     np.testing.assert_allclose(up[::3], j, atol=1e-12)
 

@@ -3,9 +3,12 @@
 import numpy as np
 import pytest
 
-from ude_core import music as M
+from ude_core.motion import beats as B
+from ude_core.post import time_warp as W
+from ude_research.data import music_pairs as P
+from ude_research.data import music_synth as M
 from ude_core.errors import UDEError
-from ude_core.motion import Motion
+from ude_core.motion.motion import Motion
 
 
 @pytest.mark.parametrize("genre", sorted(M.GENRES))
@@ -74,27 +77,27 @@ def _bouncer(seconds=10.0, seed=0):
 def test_time_warp_identity_and_stretch():
     m = _bouncer(4.0)
     d = (m.num_frames - 1) / 20
-    same = M.time_warp(m, [0, 1.0, d], [0, 1.0, d])
+    same = W.time_warp(m, [0, 1.0, d], [0, 1.0, d])
     assert same.num_frames == m.num_frames and np.allclose(same.poses, m.poses, atol=1e-5)
-    slow = M.time_warp(m, [0, d], [0, 2 * d], smooth=False)
+    slow = W.time_warp(m, [0, d], [0, 2 * d], smooth=False)
     assert slow.num_frames == 2 * (m.num_frames - 1) + 1
     assert np.allclose(slow.trans[::2], m.trans, atol=1e-5)
     with pytest.raises(UDEError, match="increase"):
-        M.time_warp(m, [0, 1, 0.5], [0, 1, 2])
+        W.time_warp(m, [0, 1, 0.5], [0, 1, 2])
     fine = np.linspace(0, d, 200)
     anchors_s, anchors_d = [0, 1.0, 2.0, d], [0, 1.3, 2.1, d + 0.4]
-    mapped = M.warp_map(anchors_s, anchors_d, np.array(anchors_s))
+    mapped = W.warp_map(anchors_s, anchors_d, np.array(anchors_s))
     assert np.allclose(mapped, anchors_d)  # the smooth warp still passes through every anchor
-    assert np.all(np.diff(M.warp_map(anchors_s, anchors_d, fine)) > 0)
+    assert np.all(np.diff(W.warp_map(anchors_s, anchors_d, fine)) > 0)
 
 
 def test_beat_warp_moves_motion_beats_onto_music_beats():
     m = _bouncer(12.0, seed=1)
     bpm = 100.0
-    before = M.motion_bas(m, M.beat_grid(m.seconds, bpm, 0.0)[0])
-    w = M.beat_warp(m, bpm)
+    before = B.motion_bas(m, M.beat_grid(m.seconds, bpm, 0.0)[0])
+    w = P.beat_warp(m, bpm)
     grid = M.beat_grid(w.motion.seconds, bpm, w.offset)[0]
-    after = M.motion_bas(w.motion, grid)
+    after = B.motion_bas(w.motion, grid)
     # The anchors land exactly on beats; the re-detected beats follow them.
     assert len(w.dst_anchors) >= 8
     assert np.allclose((w.dst_anchors - w.offset) / (60 / bpm), np.round((w.dst_anchors - w.offset) / (60 / bpm)),
@@ -104,28 +107,28 @@ def test_beat_warp_moves_motion_beats_onto_music_beats():
 
 def test_pair_with_music_features_and_evidence():
     m = _bouncer(6.0, seed=2)
-    p = M.pair_with_music(m, seed=5, genre="backbeat_rock")
+    p = P.pair_with_music(m, seed=5, genre="backbeat_rock")
     assert p.audio.shape == (3 * p.motion.num_frames, 438) and p.motion.fps == 20.0
     assert 70 <= p.music.bpm <= 180 and abs(p.music.seconds - p.motion.num_frames / 20) < 1e-6
     assert p.bas_after >= p.bas_uniform - 1e-9 and p.bas_after > p.bas_before
     assert p.info["warp"] in ("beats", "tempo")
-    q = M.pair_with_music(m, seed=5, genre="backbeat_rock")
+    q = P.pair_with_music(m, seed=5, genre="backbeat_rock")
     assert np.array_equal(p.audio, q.audio)  # reproducible from the seed
     still = Motion(20.0, np.zeros((40, 3)), np.zeros((40, 24, 3)))
     with pytest.raises(UDEError, match="kinematic beats"):
-        M.pair_with_music(still, seed=0)
+        P.pair_with_music(still, seed=0)
 
 
 def test_choose_tempo_stays_near_natural():
     rng = np.random.default_rng(0)
     for nat in (60, 100, 150, 200):
         for _ in range(20):
-            bpm, ratio = M.choose_tempo(nat, rng)
+            bpm, ratio = P.choose_tempo(nat, rng)
             assert 70 <= bpm <= 180 and ratio in (0.5, 1.0, 2.0)
             assert 0.88 - 1e-9 <= bpm / (nat * ratio) <= 1.12 + 1e-9 or bpm in (70, 180)
 
 
 def test_a_wide_spread_puts_the_same_motion_at_many_tempos():
     rng = np.random.default_rng(1)
-    factors = [bpm / (100 * ratio) for bpm, ratio in (M.choose_tempo(100, rng, jitter=0.3) for _ in range(200))]
+    factors = [bpm / (100 * ratio) for bpm, ratio in (P.choose_tempo(100, rng, jitter=0.3) for _ in range(200))]
     assert 0.7 - 1e-9 <= min(factors) < 0.8 and 1.2 < max(factors) <= 1.3 + 1e-9

@@ -3,14 +3,13 @@
 import numpy as np
 import pytest
 import soundfile as sf
-import torch
 
-from ude_core.bundle import init_bundle, load_bundle
-from ude_core.config import default_config
+from ude_core.models.bundle import init_bundle, load_bundle
+from ude_core.models.config import default_config
 from ude_core.errors import Cancelled, UDEError
-from ude_core.job import Options, Segment
-from ude_core.motion import KIND_AUDIO, KIND_TEXT
-from ude_core.pipeline import PREFIX_TOKENS, UDEPipeline
+from ude_core.inference.job import Options, Segment
+from ude_core.motion.motion import KIND_AUDIO, KIND_TEXT
+from ude_core.inference.pipeline import PREFIX_TOKENS, UDEPipeline
 
 
 @pytest.fixture(scope="module")

@@ -6,8 +6,8 @@ import pickle
 import numpy as np
 import pytest
 
-from ude_core import public_datasets as P
-from ude_core.dataset import AUDIO_PER_FRAME, MotionDataset
+from ude_research.data import public_datasets as P
+from ude_research.data.dataset import AUDIO_PER_FRAME, MotionDataset
 from ude_core.errors import UDEError
 
 
@@ -128,7 +128,7 @@ def test_music_id():
 def test_aistpp_loader(tmp_path):
     import soundfile as sf
 
-    from ude_core.music import synthesize
+    from ude_research.data.music_synth import synthesize
 
     root = tmp_path / "aist"
     (root / "motions").mkdir(parents=True)

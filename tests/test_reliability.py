@@ -15,13 +15,13 @@ import pytest
 import soundfile as sf
 import torch
 
-from ude_core import text as T
-from ude_core.audio import SAMPLE_RATE, features_from_file, load_audio
-from ude_core.bundle import init_bundle
+from ude_core.conditions import text as T
+from ude_core.conditions.audio import SAMPLE_RATE, features_from_file, load_audio
+from ude_core.models.bundle import init_bundle
 from ude_core.cli import main
-from ude_core.config import DMDConfig, MATEConfig, UDEConfig, UTTConfig, VQConfig
+from ude_core.models.config import DMDConfig, MATEConfig, UDEConfig, UTTConfig, VQConfig
 from ude_core.errors import UDEError, UDEWarning, atomic_output, user_warnings
-from ude_core.motion import Motion
+from ude_core.motion.motion import Motion
 
 ENCODER = "test-words"
 
@@ -423,7 +423,7 @@ def test_a_failing_second_job_keeps_the_first_jobs_file_and_the_old_second(model
 def smpl_arrays(sparse: bool):
     import scipy.sparse
 
-    from ude_core.skeleton import PARENTS
+    from ude_core.motion.skeleton import PARENTS
 
     v = 30
     rng = np.random.default_rng(0)
@@ -438,7 +438,7 @@ def smpl_arrays(sparse: bool):
 
 def test_smpl_model_pickles_load_without_running_code(tmp_path):
     pytest.importorskip("smplx")
-    from ude_blender import smpl_body
+    from ude_blender.pure import smpl_body
 
     good = tmp_path / "SMPL_NEUTRAL.pkl"
     good.write_bytes(pickle.dumps(smpl_arrays(sparse=True), protocol=2))
@@ -466,7 +466,7 @@ def test_smpl_model_pickles_load_without_running_code(tmp_path):
 
 
 def test_audio_ranges_over_the_length_limit_are_refused_before_reading(tmp_path):
-    from ude_core import audio as A
+    from ude_core.conditions import audio as A
 
     path = tmp_path / "long.wav"
     rate = 8000
@@ -478,4 +478,4 @@ def test_audio_ranges_over_the_length_limit_are_refused_before_reading(tmp_path)
     with pytest.raises(UDEError, match=r"long.wav: the range 0-1802 s is 1802 s, more than the limit of 1800 s"):
         load_audio(path)
     assert abs(len(load_audio(path, start=1790.0)) - 12 * SAMPLE_RATE) <= 2  # a part of it is fine
-    assert A.MAX_SECONDS == __import__("ude_core.job", fromlist=["x"]).MAX_SECONDS
+    assert A.MAX_SECONDS == __import__("ude_core.inference.job", fromlist=["x"]).MAX_SECONDS

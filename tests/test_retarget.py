@@ -9,13 +9,13 @@ motion that drove them.
 import numpy as np
 import pytest
 
-from ude_core import rotations as rot
-from ude_core.bvh import BVH, read_bvh, write_bvh
+from ude_core.motion import rotations as rot
+from ude_core.io.bvh import BVH, read_bvh, write_bvh
 from ude_core.errors import UDEError
-from ude_core.motion import Motion
-from ude_core.retarget import (bvh_to_motion, detect_mapping, load_bvh_motion, map_bones, motion_to_bvh,
+from ude_core.motion.motion import Motion
+from ude_core.io.bvh_to_smpl import (bvh_to_motion, detect_mapping, load_bvh_motion, map_bones, motion_to_bvh,
                                plan_retarget, save_bvh_motion, split_name)
-from ude_core.skeleton import JOINT_NAMES, PARENTS, Skeleton, forward_kinematics
+from ude_core.motion.skeleton import JOINT_NAMES, PARENTS, Skeleton, forward_kinematics
 
 Z_UP = np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]])  # SMPL (Y up, +Z forward) -> Blender-like Z up
 MIRROR = np.diag([-1.0, 1, 1])  # a left-handed export

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 import torch
 
-from ude_core import rotations as rot
+from ude_core.motion import rotations as rot
 
 ORDERS = ["XYZ", "XZY", "YXZ", "YZX", "ZXY", "ZYX"]
 

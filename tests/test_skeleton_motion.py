@@ -1,10 +1,10 @@
 import numpy as np
 import pytest
 
-from ude_core import features, rotations as rot
+from ude_core.motion import features, rotations as rot
 from ude_core.errors import UDEError
-from ude_core.motion import Motion, swap_left_right
-from ude_core.skeleton import FOOT_JOINTS, JOINT_NAMES, MIRROR, PARENTS, Skeleton, forward_kinematics
+from ude_core.motion.motion import Motion, swap_left_right
+from ude_core.motion.skeleton import FOOT_JOINTS, JOINT_NAMES, MIRROR, PARENTS, Skeleton, forward_kinematics
 
 
 def random_motion(t=30, fps=30.0, seed=0):

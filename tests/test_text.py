@@ -7,7 +7,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from ude_core import text as T
+from ude_core.conditions import text as T
 from ude_core.errors import UDEError
 
 WALK, WALKING, KICK = "a person walks forward", "someone is walking", "a man kicks with his right leg"

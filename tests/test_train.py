@@ -17,13 +17,16 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from ude_core import train as T
-from ude_core.bundle import load_bundle
-from ude_core.config import DMDConfig, MATEConfig, UTTConfig, VQConfig, default_config
-from ude_core.dataset import Clip, MotionDataset
+from ude_research.train import train as T
+from ude_research.train.checkpoints import save_checkpoint
+from ude_research.train.options import EXIT_STOPPED, TrainOptions
+from ude_research.train.vq_stage import VQStage
+from ude_core.models.bundle import load_bundle
+from ude_core.models.config import DMDConfig, MATEConfig, UTTConfig, VQConfig, default_config
+from ude_research.data.dataset import Clip, MotionDataset
 from ude_core.errors import UDEError
-from ude_core.features import encode
-from ude_core.motion import Motion
+from ude_core.motion.features import encode
+from ude_core.motion.motion import Motion
 
 TEXTS = ["a person walks forward", "someone waves with the left hand", "a man jumps up and down",
          "a person turns around slowly", "somebody kicks with the right leg", "a dancer spins"]
@@ -80,7 +83,7 @@ def config_file(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def minilm():
-    from ude_core import text
+    from ude_core.conditions import text
 
     try:
         return text.MiniLMEncoder()
@@ -92,7 +95,7 @@ def opts(stage, data, out, **kw):
     base = dict(batch=4, lr=1e-3, warmup=2, val_every=4, ckpt_every=4, log_every=2, progress=False,
                 threads=1, window=32 if stage == "vq" else None)
     base.update(kw)
-    return T.TrainOptions(stage, str(data), str(out), **base)
+    return TrainOptions(stage, str(data), str(out), **base)
 
 
 def rows(path):
@@ -167,7 +170,7 @@ def test_later_stages_keep_the_bundles_statistics(trained, data, tmp_path):
 def test_trained_bundle_generates_from_text_and_audio(trained, minilm, tmp_path):
     import soundfile as sf
 
-    from ude_core.pipeline import UDEPipeline
+    from ude_core.inference.pipeline import UDEPipeline
 
     out, _ = trained
     pipe = UDEPipeline(load_bundle(out), text_encoder=minilm)
@@ -261,19 +264,19 @@ def test_time_limit_and_sigterm_stop_with_a_checkpoint(data, config_file, tmp_pa
     out = tmp_path / "m"
     code = T.main(["vq", "--data", str(data), "--out", str(out), "--config", str(config_file), "--steps", "50",
                    "--batch", "2", "--window", "32", "--threads", "1", "--time-limit", "1e-6", "--quiet"])
-    assert code == T.EXIT_STOPPED
+    assert code == EXIT_STOPPED
     state = json.loads((out / "train/vq/state.json").read_text())
     assert state["step"] == 1 and not state["finished"]
     assert (out / "vq.safetensors").is_file()  # the bundle is written even when stopped early
 
-    original = T._VQStage.train_step
+    original = VQStage.train_step
 
     def terminate_at_step_3(self, step, fresh):
         if step == 2:
             os.kill(os.getpid(), signal.SIGTERM)
         return original(self, step, fresh)
 
-    monkeypatch.setattr(T._VQStage, "train_step", terminate_at_step_3)
+    monkeypatch.setattr(VQStage, "train_step", terminate_at_step_3)
     before = signal.getsignal(signal.SIGTERM)
     result = T.train(opts("vq", data, out, config=str(config_file), steps=50, batch=2))
     assert result["stopped"] == "terminated" and result["step"] == 3  # resumed at 1, stopped after step 3
@@ -319,13 +322,13 @@ def test_ddp_two_gloo_processes(data, config_file, tmp_path):
     driver = tmp_path / "driver.py"
     driver.write_text(textwrap.dedent(f"""
         import torch, torch.distributed as dist
-        import ude_core.train as T
-        save = T._save_checkpoint
+        import ude_research.train.train as T
+        save = T.save_checkpoint
         def spy(run, st, step, *a, **k):  # weights of every process at each checkpoint
             total = sum(float(p.double().sum()) for m in st.modules.values() for p in m.parameters())
             open(f"{probe}/{{run.opts.stage}}-{{step}}-rank{{run.dist.rank}}", "w").write(repr(total))
             return save(run, st, step, *a, **k)
-        T._save_checkpoint = spy
+        T.save_checkpoint = spy
 
         class Words:  # stands in for MiniLM, whose import would dominate this test's time
             id, dim = "minilm-l6-v2", 384
@@ -364,7 +367,7 @@ def test_ddp_two_gloo_processes(data, config_file, tmp_path):
 def test_init_starts_a_fresh_stage_from_another_bundles_weights(trained, data, minilm, tmp_path):
     from safetensors.torch import load_file
 
-    from ude_core.bundle import init_bundle
+    from ude_core.models.bundle import init_bundle
 
     out, _ = trained
     shutil.copytree(out, tmp_path / "ft", ignore=shutil.ignore_patterns("utt*", "mate*", "train"))

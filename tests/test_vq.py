@@ -5,9 +5,9 @@ import math
 import pytest
 import torch
 
-from ude_core.config import VQConfig, default_config, paper_config
+from ude_core.models.config import VQConfig, default_config, paper_config
 from ude_core.errors import UDEError
-from ude_core.vq import VQVAE, codebook_usage
+from ude_core.models.vq import VQVAE, codebook_usage
 
 D = 12
 

@@ -16,8 +16,9 @@ from dataclasses import dataclass, field
 import bpy
 import numpy as np
 
-from . import blender_rig, keys, mapping as mp, retarget, timeline
-from .engine import MODEL_FPS, Options, Segment, UDEError
+from . import blender_rig, keys
+from .pure import mapping as mp, rig_retarget as retarget, timeline
+from .pure.engine import MODEL_FPS, Options, Segment, UDEError
 from .sequencer import fps_of
 
 

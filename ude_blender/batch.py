@@ -30,8 +30,8 @@ import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from . import engine
-from .engine import Options, Segment, UDEError, job as jobmod
+from .pure import engine
+from .pure.engine import Options, Segment, UDEError, job as jobmod
 
 EXIT_USER_ERROR = 2
 EXPORTS = (".fbx", ".glb", ".gltf", ".bvh")
@@ -237,10 +237,10 @@ def run_task(task: Task, pipe, smpl_model: str = "", progress=None) -> dict:
     import bpy
 
     from . import apply as ap
-    from . import mapping as mp
+    from .pure import mapping as mp
     from . import sequencer
 
-    from .engine import errors
+    from .pure.engine import errors
 
     check_task(task)
     notes: list[str] = []
@@ -400,11 +400,11 @@ def main(argv: list[str] | None = None) -> int:
         if not tasks:
             print("no jobs in this shard", file=sys.stderr)
             return 0
-        from . import engine
+        from .pure import engine
 
         engine.keep_triton_out()
         pipe = engine.load_pipeline(a.model) if not a.text_weights else \
-            engine.module("pipeline").UDEPipeline.load(a.model, text_weights=a.text_weights)
+            engine.module("inference.pipeline").UDEPipeline.load(a.model, text_weights=a.text_weights)
 
         def progress(stage, fraction):
             print(f"  {stage}: {100 * fraction:.0f}%", file=sys.stderr)

@@ -9,9 +9,9 @@ import bpy
 import numpy as np
 from mathutils import Matrix
 
-from . import smpl_rig
-from .engine import UDEError
-from .retarget import JOINTS, Rig
+from .pure import smpl_rig
+from .pure.engine import UDEError
+from .pure.rig_retarget import JOINTS, Rig
 
 SMPL_NAME = "SMPL"
 
@@ -84,11 +84,11 @@ def create_smpl_armature(collection: bpy.types.Collection, name: str = SMPL_NAME
     model files through smplx; falls back to the stand-in with a UDEError if unavailable
     is the caller's choice), or "NONE".
     """
-    from .engine import skeleton as sk
+    from .pure.engine import skeleton as sk
 
     mesh_data = None
     if body == "SMPL":
-        from . import smpl_body
+        from .pure import smpl_body
 
         mesh_data = smpl_body.load(smpl_model)
         heads, tails = smpl_rig.bone_layout(mesh_data.joints)
@@ -168,7 +168,7 @@ def probe_follows(obj: bpy.types.Object, rig: Rig, bones: dict[str, str], root: 
     idx = {n: rig.index(n) for n in mapped}
     rng = np.random.default_rng(7)
     errors = {n: {} for n in mapped}
-    from .engine import rotations as rot
+    from .pure.engine import rotations as rot
     try:
         for _ in range(2):
             basis = {}

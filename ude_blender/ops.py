@@ -17,9 +17,10 @@ from bpy.app.handlers import persistent
 from bpy.props import BoolProperty, EnumProperty, StringProperty
 
 from . import apply as ap
-from . import engine, mapping as mp, prefs, sequencer
-from .engine import Options, Segment, UDEError
-from .worker import Job, one_line, run_sync
+from .pure import engine, mapping as mp
+from . import prefs, sequencer
+from .pure.engine import Options, Segment, UDEError
+from .pure.worker import Job, one_line, run_sync
 
 POLL_SECONDS = 0.1
 
@@ -96,7 +97,7 @@ def build_request(context) -> ap.Request:
         mapping = target_mapping(target)
         ap.prepare(target, mapping, context.view_layer)  # fail now, not after generating
     if s.body == "SMPL" and target is None:
-        from . import smpl_body
+        from .pure import smpl_body
 
         smpl_body.find_model_file((p.smpl_model if p else "") or "")
     start = scene.frame_start if s.start == "SCENE" else scene.frame_current

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import bpy
 from bpy.props import BoolProperty, StringProperty
 
-from .worker import Job
+from .pure.worker import Job
 
 ADDON = __package__
 # (import name, pip requirement): the engine's run-time needs (see pyproject.toml).
@@ -150,7 +150,7 @@ def run_install(cmd: list[str], progress, cancelled) -> str:
     if cancelled():
         return "installation cancelled"
     if code != 0:
-        from .engine import UDEError
+        from .pure.engine import UDEError
 
         raise UDEError(f"pip failed (exit {code}): {last[:200]}")
     progress("done", 1.0)
@@ -222,7 +222,7 @@ class UDE_OT_free_model(bpy.types.Operator):
     bl_description = "Forget the loaded model (it is loaded again on the next Generate)"
 
     def execute(self, context):
-        from . import engine
+        from .pure import engine
 
         engine.forget_pipelines()
         return {"FINISHED"}

@@ -7,7 +7,7 @@ import bpy
 from bpy.props import (BoolProperty, CollectionProperty, EnumProperty, FloatProperty, IntProperty,
                        PointerProperty, StringProperty)
 
-from .retarget import JOINTS
+from .pure.rig_retarget import JOINTS
 
 
 def _is_armature(self, obj):

@@ -10,8 +10,8 @@ import os
 
 import bpy
 
-from . import timeline
-from .engine import Segment, UDEError
+from .pure import timeline
+from .pure.engine import Segment, UDEError
 
 
 def fps_of(scene) -> float:

@@ -18,12 +18,12 @@ EXIT_USER_ERROR = 2
 
 
 def _motion_from(path: Path, fps: float | None):
-    from .motion import Motion
+    from .motion.motion import Motion
 
     suffix = path.suffix.lower()
     if suffix == ".bvh":
-        from .bvh import read_bvh
-        from .retarget import bvh_to_motion
+        from .io.bvh import read_bvh
+        from .io.bvh_to_smpl import bvh_to_motion
 
         motion = bvh_to_motion(read_bvh(path), fps=fps)
     elif suffix == ".npz":
@@ -45,8 +45,8 @@ def cmd_convert(a) -> int:
     if dst.suffix.lower() == ".npz":
         motion.save(dst)
     else:
-        from .bvh import write_bvh
-        from .retarget import motion_to_bvh
+        from .io.bvh import write_bvh
+        from .io.bvh_to_smpl import motion_to_bvh
 
         write_bvh(dst, motion_to_bvh(motion))
     print(f"{dst}: {motion.num_frames} frames at {motion.fps:g} fps ({motion.seconds:.2f} s)")
@@ -55,8 +55,8 @@ def cmd_convert(a) -> int:
 
 def _describe_motion_file(path: Path) -> dict:
     if path.suffix.lower() == ".bvh":
-        from .bvh import read_bvh
-        from .retarget import detect_mapping
+        from .io.bvh import read_bvh
+        from .io.bvh_to_smpl import detect_mapping
 
         bvh = read_bvh(path)
         try:
@@ -81,17 +81,17 @@ def _describe_motion_file(path: Path) -> dict:
 
 def _describe_model(model: str | None, config_name: str | None) -> dict:
     if model:
-        from .bundle import load_bundle
+        from .models.bundle import load_bundle
 
         bundle = load_bundle(model)
         config, modules = bundle.config, bundle.modules
     else:
-        from .bundle import build_modules
-        from .config import config_by_name
+        from .models.bundle import build_modules
+        from .models.config import config_by_name
 
         config = config_by_name(config_name)
         modules = build_modules(config)
-    from .bundle import count_parameters
+    from .models.bundle import count_parameters
 
     params = {name: count_parameters(m) for name, m in modules.items()}
     return {"model": model or config_name, "config": config.to_dict(), "parameters": params,
@@ -119,8 +119,8 @@ def _write_motions(motions, out: Path) -> list[Path]:
                                              for i in range(len(motions))]
     for motion, path in zip(motions, paths):
         if path.suffix.lower() == ".bvh":
-            from .bvh import write_bvh
-            from .retarget import motion_to_bvh
+            from .io.bvh import write_bvh
+            from .io.bvh_to_smpl import motion_to_bvh
 
             write_bvh(path, motion_to_bvh(motion))
         else:
@@ -130,7 +130,7 @@ def _write_motions(motions, out: Path) -> list[Path]:
 
 def add_generate_arguments(g) -> None:
     """The options of `ude generate` (also taken by the add-on's headless batch)."""
-    from .job import MAX_BEAT_ACCENT, Options
+    from .inference.job import MAX_BEAT_ACCENT, Options
 
     g.add_argument("--text", help="a prompt, e.g. 'a person waves with the left hand'")
     g.add_argument("--seconds", type=float, default=4.0, help="length of the text segment (default 4)")
@@ -162,7 +162,7 @@ def add_generate_arguments(g) -> None:
 
 def options_from_args(a, base=None):
     """`base` (default Options()) with the sampling options given on the command line."""
-    from .job import Options
+    from .inference.job import Options
 
     given = {"seed": a.seed, "samples": a.samples, "decoder": a.decoder, "steps": a.steps,
              "temperature": a.temperature, "top_k": a.top_k, "top_p": a.top_p,
@@ -175,7 +175,7 @@ def segments_from_args(a) -> tuple:
     """--text and/or --audio as segments (text first); () when neither is given."""
     import os
 
-    from .job import Segment
+    from .inference.job import Segment
 
     if a.job and (a.text is not None or a.audio is not None):
         raise UDEError("give either --job or --text/--audio, not both")
@@ -190,7 +190,7 @@ def segments_from_args(a) -> tuple:
 
 
 def _jobs_from_args(a):
-    from .job import Job, load_job_file
+    from .inference.job import Job, load_job_file
 
     segments = segments_from_args(a)
     if a.job:
@@ -210,7 +210,7 @@ def _jobs_from_args(a):
 
 
 def cmd_generate(a) -> int:
-    from .pipeline import UDEPipeline
+    from .inference.pipeline import UDEPipeline
 
     jobs = _jobs_from_args(a)
     for job in jobs:
@@ -249,14 +249,32 @@ class _progress_bar:
 
 
 def cmd_init(a) -> int:
-    from .bundle import init_bundle
-    from .config import config_by_name
+    from .models.bundle import init_bundle
+    from .models.config import config_by_name
 
     if Path(a.out).exists() and not a.force:
         raise UDEError(f"{a.out} already exists; refusing to replace it with random weights (use --force)")
     init_bundle(a.out, config_by_name(a.config), seed=a.seed)
     print(f"{a.out}: randomly initialised '{a.config}' model")
     return 0
+
+
+COMMANDS_GROUP = "ude.commands"
+
+
+def add_installed_commands(sub) -> None:
+    """The subcommands other installed packages register under the entry-point group
+    "ude.commands" (the research tools add data, train, eval and bench), so the engine
+    never imports them and runs without them (inside Blender, for one)."""
+    from importlib.metadata import entry_points
+
+    for ep in sorted(entry_points(group=COMMANDS_GROUP), key=lambda e: e.name):
+        try:
+            add_parser = ep.load()
+        except ImportError as e:
+            print(f"ude: warning: command {ep.name!r} is unavailable ({e})", file=sys.stderr)
+            continue
+        add_parser(sub)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -290,16 +308,7 @@ def build_parser() -> argparse.ArgumentParser:
     n.add_argument("--force", action="store_true", help="replace an existing bundle folder")
     n.set_defaults(func=cmd_init)
 
-    from .data import add_data_parser
-    from .eval import add_eval_parser
-    from .train import add_train_parser
-
-    add_data_parser(sub)
-    add_train_parser(sub)
-    add_eval_parser(sub)
-    from .bench import add_bench_parser
-
-    add_bench_parser(sub)
+    add_installed_commands(sub)
     return p
 
 

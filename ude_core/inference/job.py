@@ -1,0 +1,210 @@
+"""Segments and job files: what to generate, in order.
+
+A job file (TOML) is shared by `ude generate --job` and the add-on's headless batch:
+
+    seed = 1                 # optional defaults for every job
+    decoder = "vq"
+
+    [[jobs]]                 # or, for a single job, put `segments` at the top level
+    out = "wave_then_dance.npz"
+    [[jobs.segments]]
+    kind = "text"
+    prompt = "a person waves with the left hand"
+    seconds = 4
+    [[jobs.segments]]
+    kind = "audio"
+    path = "song.wav"        # relative to the job file
+    start = 10.0
+    end = 30.0
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field, fields, replace
+from pathlib import Path
+
+from ..errors import UDEError
+
+MAX_SECONDS = 30 * 60.0  # longer than any song we expect; beyond this is surely a typo
+MAX_JOB_BYTES = 1 << 20
+MAX_SEGMENTS = 1000
+
+
+@dataclass(frozen=True)
+class Segment:
+    kind: str  # "text" or "audio"
+    prompt: str = ""
+    seconds: float | None = None  # length of a text segment
+    path: str = ""  # audio file
+    start: float | None = None  # seconds into the audio file
+    end: float | None = None
+
+    def validate(self, where: str = "segment") -> "Segment":
+        if self.kind == "text":
+            if not self.prompt.strip():
+                raise UDEError(f"{where}: empty prompt")
+            check_seconds(self.seconds, f"{where}: seconds")
+        elif self.kind == "audio":
+            if not self.path:
+                raise UDEError(f"{where}: audio segment needs a path")
+            for name in ("start", "end"):
+                value = getattr(self, name)
+                if value is not None and not (math.isfinite(value) and value >= 0):
+                    raise UDEError(f"{where}: {name} must be a non-negative number of seconds, got {value}")
+            if self.start is not None and self.end is not None and self.end <= self.start:
+                raise UDEError(f"{where}: end ({self.end}) must be after start ({self.start})")
+        else:
+            raise UDEError(f"{where}: kind must be 'text' or 'audio', got {self.kind!r}")
+        return self
+
+
+def check_seconds(seconds, what: str = "seconds") -> float:
+    if seconds is None or isinstance(seconds, bool) or not isinstance(seconds, (int, float)):
+        raise UDEError(f"{what} must be a number, got {seconds!r}")
+    if not math.isfinite(seconds) or seconds <= 0:
+        raise UDEError(f"{what} must be positive and finite, got {seconds}")
+    if seconds > MAX_SECONDS:
+        raise UDEError(f"{what} = {seconds} is more than the limit of {MAX_SECONDS:g}")
+    return float(seconds)
+
+
+MAX_BEAT_ACCENT = 0.6  # beyond it the motion all but stops on every beat
+
+
+@dataclass(frozen=True)
+class Options:
+    """How to sample and decode; the same for every segment of a job."""
+
+    seed: int = 0
+    samples: int = 1
+    decoder: str = "vq"  # "vq" (fast, deterministic) or "dmd" (diffusion, seeded)
+    steps: int | None = None  # diffusion steps (DDIM below the model's 1000; all = DDPM); None: the model's
+    temperature: float = 1.0
+    top_k: int | None = None  # sample among the k likeliest tokens; None: the model's; 0: all tokens
+    top_p: float | None = None
+    cleanup: bool = True  # plant the feet (ude_core.post.cleanup): foot locking, leg IK, grounding
+    audio_hop: int | None = None  # tokens the music window slides per step; None: the model's
+    beat_sync: bool = True  # music: the motion takes the music's tempo and lands on its beats (beatsync)
+    beat_accent: float = 0.3  # with beat_sync: how much the motion eases into each beat (0: not at all)
+
+    def validate(self) -> "Options":
+        if self.decoder not in ("vq", "dmd"):
+            raise UDEError(f"decoder must be 'vq' or 'dmd', got {self.decoder!r}")
+        if not 1 <= self.samples <= 64:
+            raise UDEError(f"samples must be between 1 and 64, got {self.samples}")
+        if not 0 <= self.seed < 2 ** 63:
+            raise UDEError(f"seed must be between 0 and 2**63 - 1, got {self.seed}")
+        if self.steps is not None and not 1 <= self.steps <= 1000:
+            raise UDEError(f"steps must be between 1 and 1000, got {self.steps}")
+        if not (math.isfinite(self.temperature) and self.temperature > 0):
+            raise UDEError(f"temperature must be positive, got {self.temperature}")
+        if self.top_k is not None and self.top_k < 0:
+            raise UDEError(f"top_k must be 0 (all tokens) or more, got {self.top_k}")
+        if self.top_p is not None and not 0 < self.top_p <= 1:
+            raise UDEError(f"top_p must be in (0, 1], got {self.top_p}")
+        if self.audio_hop is not None and not 1 <= self.audio_hop <= 40:
+            raise UDEError(f"audio_hop must be between 1 and 40 tokens, got {self.audio_hop}")
+        if not (math.isfinite(self.beat_accent) and 0 <= self.beat_accent <= MAX_BEAT_ACCENT):
+            raise UDEError(f"beat_accent must be between 0 and {MAX_BEAT_ACCENT}, got {self.beat_accent}")
+        for name in ("cleanup", "beat_sync"):
+            if not isinstance(getattr(self, name), bool):
+                raise UDEError(f"{name} must be true or false, got {getattr(self, name)!r}")
+        return self
+
+
+@dataclass(frozen=True)
+class Job:
+    segments: tuple[Segment, ...]
+    options: Options = field(default_factory=Options)
+    out: str = ""  # output file, relative paths resolved against the job file
+    extra: dict = field(default_factory=dict)  # keys for other front ends (the add-on's batch)
+
+
+_SEGMENT_KEYS = {f.name for f in fields(Segment)}
+_OPTION_KEYS = {f.name for f in fields(Options)}
+
+
+def _typed(value, kind, where):
+    if kind is float and isinstance(value, int) and not isinstance(value, bool):
+        return float(value)
+    if not isinstance(value, kind) or isinstance(value, bool) and kind is not bool:
+        raise UDEError(f"{where} must be {kind.__name__}, got {value!r}")
+    return value
+
+
+def _segment(raw, where: str, base: Path) -> Segment:
+    if not isinstance(raw, dict):
+        raise UDEError(f"{where} must be a table")
+    unknown = set(raw) - _SEGMENT_KEYS
+    if unknown:
+        raise UDEError(f"{where}: unknown key(s) {', '.join(sorted(unknown))}")
+    if "kind" not in raw:
+        raise UDEError(f"{where}: needs a kind ('text' or 'audio')")
+    kw = {}
+    for key, value in raw.items():
+        kind = str if key in ("kind", "prompt", "path") else float
+        kw[key] = _typed(value, kind, f"{where}.{key}")
+    seg = Segment(**kw)
+    if seg.kind == "audio" and seg.path and not Path(seg.path).is_absolute():
+        seg = replace(seg, path=str(base / seg.path))
+    return seg.validate(where)
+
+
+def _options(raw: dict, defaults: Options, where: str) -> Options:
+    kw = {}
+    for key in _OPTION_KEYS & set(raw):
+        kind = {"decoder": str, "temperature": float, "top_p": float, "cleanup": bool,
+                "beat_sync": bool, "beat_accent": float}.get(key, int)
+        kw[key] = _typed(raw[key], kind, f"{where}.{key}")
+    try:
+        return replace(defaults, **kw).validate()
+    except UDEError as e:
+        raise UDEError(f"{where}: {e}") from None
+
+
+def parse_job_text(text: str, base: Path, name: str = "job") -> list[Job]:
+    """Parse a job file's text; relative audio and output paths resolve against `base`."""
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise UDEError(f"{name}: not valid TOML ({e})") from None
+    raw_jobs = doc.get("jobs")
+    if raw_jobs is None:
+        raw_jobs = [{k: v for k, v in doc.items() if k not in _OPTION_KEYS}]
+    if not isinstance(raw_jobs, list) or not raw_jobs:
+        raise UDEError(f"{name}: 'jobs' must be a non-empty list of tables")
+    defaults = _options(doc, Options(), name)
+    jobs = []
+    for i, raw in enumerate(raw_jobs):
+        where = f"{name}: jobs[{i}]"
+        if not isinstance(raw, dict):
+            raise UDEError(f"{where} must be a table")
+        segs = raw.get("segments")
+        if not isinstance(segs, list) or not segs:
+            raise UDEError(f"{where}: needs at least one [[segments]] entry")
+        if len(segs) > MAX_SEGMENTS:
+            raise UDEError(f"{where}: {len(segs)} segments is more than the limit of {MAX_SEGMENTS}")
+        segments = tuple(_segment(s, f"{where}.segments[{j}]", base) for j, s in enumerate(segs))
+        out = raw.get("out", "")
+        if not isinstance(out, str):
+            raise UDEError(f"{where}.out must be a string")
+        if out and not Path(out).is_absolute():
+            out = str(base / out)
+        extra = {k: v for k, v in raw.items() if k not in ("segments", "out") and k not in _OPTION_KEYS}
+        jobs.append(Job(segments, _options(raw, defaults, where), out, extra))
+    return jobs
+
+
+def load_job_file(path: str | Path) -> list[Job]:
+    path = Path(path)
+    if not path.is_file():
+        raise UDEError(f"{path}: no such job file")
+    if path.stat().st_size > MAX_JOB_BYTES:
+        raise UDEError(f"{path}: job file is larger than {MAX_JOB_BYTES} bytes")
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (UnicodeDecodeError, OSError) as e:
+        raise UDEError(f"{path}: cannot read job file ({e})") from None
+    return parse_job_text(text, path.parent, str(path))

@@ -1,0 +1,352 @@
+"""UDEPipeline: segments of text and audio in, SMPL-24 motion out.
+
+    condition --MATE--> global + sequence embedding --UTT--> motion tokens --VQ or DMD--> frames
+
+Segments are chained the way the paper's Fig. 8 does it: every segment after the first
+starts its token sampling from the last `PREFIX_TOKENS` tokens of the one before, so one
+token sequence runs through the whole job and the transitions are the model's own.
+
+Audio is followed with the authors' sliding window: an 8 s window (480 audio frames)
+predicts its first tokens at once, then the window slides one token (12 audio frames)
+at a time and each step predicts one more token from the latest window. Token slot s
+always sees the audio of slots s-39..s; the slots a prefix occupies before the music
+starts hear silence (the mean audio feature), so tokens and music stay aligned.
+With `audio_hop` h > 1 (the model's config, or Options) the window slides h tokens at
+a time and predicts h tokens from each, as the first window predicts all of its own: h
+times fewer MATE encodings, the cost that dominates music. The window then ends at the
+last of its h slots, so the earlier ones hear up to h-1 slots of music ahead of them and
+as much less of the music behind. Music segments are beat-synced afterwards (beatsync).
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+
+from ..post import beatsync
+from ..motion import features as feats
+from ..conditions.audio import music_beats
+from ..errors import Cancelled, UDEError
+from .job import Options, Segment
+from ..motion.motion import KIND_AUDIO, KIND_TEXT, Motion
+
+PREFIX_TOKENS = 8  # the paper's text-then-audio transition
+MODEL_ENV = "UDE_MODEL"
+DEFAULT_MODEL_NAME = "ude-default"
+ProgressFn = Callable[[str, float], None]
+CancelFn = Callable[[], bool]
+
+
+def default_model_dir() -> Path | None:
+    """The shipped model: $UDE_MODEL, else assets/ude-default beside the engine."""
+    if os.environ.get(MODEL_ENV):
+        return Path(os.environ[MODEL_ENV])
+    # <repo>/assets in a checkout, <extension>/assets in Blender: beside ude_core either way
+    candidate = Path(__file__).resolve().parents[2] / "assets" / DEFAULT_MODEL_NAME
+    return candidate if (candidate / "config.json").is_file() else None
+
+
+@dataclass
+class _Context:
+    """Per-call state handed down to the sampling and decoding steps."""
+
+    options: Options
+    generator: "object"  # torch.Generator
+    progress: ProgressFn
+    cancel: CancelFn
+
+    def check(self):
+        if self.cancel():
+            raise Cancelled("generation cancelled")
+
+
+class UDEPipeline:
+    def __init__(self, bundle, text_encoder=None, text_weights: str | None = None):
+        self.bundle = bundle
+        self.config = bundle.config
+        self.frame_repr = {75: "ude75", 147: "rot6d"}.get(self.config.frame_dim)
+        if self.frame_repr is None:
+            raise UDEError(f"model frame size {self.config.frame_dim} matches no known frame layout")
+        self._text_encoder = text_encoder
+        self._text_weights = text_weights
+        # True: recompute as the authors' release does (no KV-cache, every audio window
+        # encoded on its own); the same tokens, slower. For `ude bench` and the tests.
+        self.recompute = False
+        self._last_features = (None, None)  # (file key, features): generating again reuses them
+        for m in bundle.modules.values():
+            m.eval()
+
+    @classmethod
+    def load(cls, model_dir: str | os.PathLike | None = None, text_weights: str | None = None) -> "UDEPipeline":
+        """Load a bundle (default: the shipped model); `text_weights` is a CLIP file if the
+        model was trained with CLIP's text tower."""
+        from ..models.bundle import load_bundle
+
+        path = Path(model_dir) if model_dir else default_model_dir()
+        if path is None:
+            raise UDEError("no model given and no built-in model found in assets/ "
+                           f"(set --model or {MODEL_ENV}, or make one with `ude init`)")
+        from ..models.bundle import INFERENCE_MODULES
+
+        return cls(load_bundle(path, only=INFERENCE_MODULES), text_weights=text_weights)
+
+    # --- front ends -------------------------------------------------------------------
+    @property
+    def text_encoder(self):
+        if self._text_encoder is None:
+            from ..conditions.text import load_text_encoder
+
+            self._text_encoder = load_text_encoder(self.config.text_encoder, self._text_weights)
+        from ..conditions.text import check_encoder
+
+        check_encoder(self.config.text_encoder, self._text_encoder)
+        return self._text_encoder
+
+    def _stat(self, name: str, dim: int):
+        import torch
+
+        value = self.bundle.stats.get(name)
+        if value is None:
+            return torch.zeros(dim) if name.endswith("mean") else torch.ones(dim)
+        return value.float()
+
+    def _encode_text(self, prompt: str, batch: int):
+        import torch
+
+        hidden, mask = self.text_encoder.encode([prompt])
+        with torch.inference_mode():
+            glob, seq, mask = self.bundle.mate(hidden.float(), mask, "text")
+        return glob.expand(batch, -1), seq.expand(batch, -1, -1), mask.expand(batch, -1)
+
+    def _raw_audio_features(self, seg: Segment) -> np.ndarray:
+        """(N, 438) features of the segment's music, 60 fps, before normalisation."""
+        from ..conditions.audio import features_from_file
+
+        try:  # the same range of the same, unchanged file: its features are already known
+            st = os.stat(seg.path)
+            key = (os.path.realpath(seg.path), st.st_mtime_ns, st.st_size, seg.start, seg.end)
+        except OSError:
+            key = None
+        if key is not None and self._last_features[0] == key:
+            return self._last_features[1]
+        raw = features_from_file(seg.path, seg.start, seg.end, refuse_silence=True)
+        self._last_features = (key, raw)
+        return raw
+
+    def _normalise_audio(self, raw: np.ndarray):
+        import torch
+
+        mean = self._stat("audio_mean", raw.shape[1])
+        std = self._stat("audio_std", raw.shape[1])
+        return (torch.from_numpy(np.ascontiguousarray(raw, dtype=np.float32)) - mean) / std
+
+    # --- token sampling ---------------------------------------------------------------
+    def _sample_kw(self, ctx: _Context) -> dict:
+        o = ctx.options
+        top_k = self.config.top_k if o.top_k is None else o.top_k
+        return dict(temperature=o.temperature, top_k=top_k or None, top_p=o.top_p, generator=ctx.generator)
+
+    def _text_tokens(self, seg: Segment, prefix, ctx: _Context, batch: int):
+        """Tokens for a text segment; beyond the UTT's block, slide with half a block of context."""
+        import torch
+
+        utt = self.bundle.utt
+        n = max(1, round(seg.seconds * self.config.fps / self.config.downsample))
+        glob, seq, mask = self._encode_text(seg.prompt, batch)
+        z = utt.draw_noise(batch, ctx.generator)
+        block, context = utt.cfg.block_size, utt.cfg.block_size // 2
+        tail = torch.zeros(batch, 0, dtype=torch.long) if prefix is None else prefix
+        new, done = [], 0
+        while done < n:
+            ctx.check()
+            ctx.progress("sampling tokens", done / n)
+            step = min(n - done, block - tail.shape[1])
+            with torch.inference_mode():
+                out = utt.sample(glob, seq, mask, step, prefix=tail, z=z, use_cache=not self.recompute,
+                                 **self._sample_kw(ctx))
+            new.append(out[:, tail.shape[1]:])
+            done += step
+            tail = out[:, -context:]
+        return torch.cat(new, dim=1)
+
+    def _audio_tokens(self, seg: Segment, raw: np.ndarray, prefix, ctx: _Context, batch: int):
+        """The authors' sliding window over raw features (N, 438), see the module docstring."""
+        import torch
+
+        from ..models.utt import audio_slots
+
+        cfg, utt, mate = self.config, self.bundle.utt, self.bundle.mate
+        per, win = cfg.audio_per_token, cfg.window_tokens
+        audio = self._normalise_audio(raw)
+        n = audio.shape[0] // per
+        if n < 1:
+            raise UDEError(f"{seg.path}: audio range is shorter than one motion token "
+                           f"({per / cfg.audio_fps:.2f} s)")
+        p = 0 if prefix is None else prefix.shape[1]
+        audio = torch.cat([audio.new_zeros(p * per, audio.shape[1]), audio[: n * per]])
+        slots = p + n
+        z = utt.draw_noise(batch, ctx.generator)
+        kw = self._sample_kw(ctx)
+
+        def encode(first_slot: int, count: int):
+            """The window's condition, and the sampling keywords with its music per slot."""
+            window = audio[first_slot * per:(first_slot + count) * per][None]
+            glob, seq, mask = mate(window, None, "audio")
+            cond = glob.expand(batch, -1), seq.expand(batch, -1, -1), mask.expand(batch, -1)
+            return cond, dict(kw, slots=audio_slots(cond[1], per))
+
+        with torch.inference_mode():
+            first = min(win, slots)
+            cond, skw = encode(0, first)
+            tokens = utt.sample(*cond, first - p, prefix=prefix, z=z, use_cache=not self.recompute, **skw)
+            hop = ctx.options.audio_hop or cfg.audio_hop
+            # After the first window, each window samples its last `hop` slots after the
+            # tokens already inside it, the way the first window samples all of its own.
+            # Hop 1 is the authors' window, step for step.
+            steps = [(s, min(hop, slots - s)) for s in range(first, slots, hop)]
+            if self.recompute:
+                for s, h in steps:
+                    ctx.check()
+                    ctx.progress("sampling tokens", (s - p) / n)
+                    cond, skw = encode(s + h - win, win)
+                    out = utt.sample(*cond, h, prefix=tokens[:, -(win - h):], z=z, use_cache=False, **skw)
+                    tokens = torch.cat([tokens, out[:, win - h:]], dim=1)
+                return tokens[:, p:]
+            # The same steps, fast: a window's condition does not depend on the tokens, so
+            # MATE and the UTT's condition keys run for a batch of windows at once and each
+            # window then runs only its motion positions. Batches stay ~64 MB (10 minutes of
+            # music need no more memory than 30 s).
+            d = utt.cfg.width
+            chunk = max(1, (64 << 20) // (4 * 2 * len(utt.blocks) * batch * (1 + win * per) * d))
+            for c0 in range(0, len(steps), chunk):
+                part = steps[c0:c0 + chunk]
+                windows = torch.stack([audio[(s + h - win) * per:(s + h) * per] for s, h in part])
+                glob, seq, mask = mate(windows, None, "audio")
+                rep = lambda t: t.repeat_interleave(batch, dim=0)  # noqa: E731  window-major, then samples
+                caches, cond_mask = utt.condition_cache(rep(glob), rep(seq), rep(mask), z.repeat(len(part), 1))
+                music = rep(audio_slots(seq, per))
+                for j, (s, h) in enumerate(part):
+                    ctx.check()
+                    ctx.progress("sampling tokens", (s - p) / n)
+                    rows = slice(j * batch, (j + 1) * batch)
+                    out = utt.sample_after([(k[rows], v[rows]) for k, v in caches], cond_mask[rows], h,
+                                           prefix=tokens[:, -(win - h):], slots=music[rows], **kw)
+                    tokens = torch.cat([tokens, out[:, win - h:]], dim=1)
+        return tokens[:, p:]
+
+    # --- decoding -----------------------------------------------------------------------
+    def _decode(self, tokens, ctx: _Context):
+        """Tokens (B, N) -> normalised frames (B, 4N, D), window by window with cross-fades,
+        because both decoders were trained on 8 s windows."""
+        import torch
+
+        win = self.config.window_tokens
+        overlap = PREFIX_TOKENS
+        n = tokens.shape[1]
+        starts = [0] if n <= win else list(range(0, n - win, win - overlap)) + [n - win]
+        d = self.config.downsample
+        out = None
+        weight = torch.zeros(n * d)
+        for i, s in enumerate(starts):
+            ctx.check()
+            ctx.progress("decoding", i / len(starts))
+            piece = self._decode_window(tokens[:, s:s + win], ctx)
+            ramp = torch.ones(piece.shape[1])
+            fade = overlap * d
+            if s > 0:
+                ramp[:fade] = torch.linspace(0, 1, fade + 2)[1:-1]
+            if s + win < n:
+                ramp[-fade:] = torch.linspace(1, 0, fade + 2)[1:-1]
+            if out is None:
+                out = piece.new_zeros(piece.shape[0], n * d, piece.shape[2])
+            out[:, s * d:s * d + piece.shape[1]] += piece * ramp[None, :, None]
+            weight[s * d:s * d + piece.shape[1]] += ramp
+        return out / weight[None, :, None]
+
+    def _decode_window(self, tokens, ctx: _Context):
+        import torch
+
+        o = ctx.options
+        with torch.inference_mode():
+            if o.decoder == "vq":
+                return self.bundle.vq.decode(tokens)
+            dmd, diffusion = self.bundle.dmd, self.bundle.diffusion()
+            shape = (tokens.shape[0], tokens.shape[1] * self.config.downsample, self.config.frame_dim)
+            common = dict(generator=ctx.generator, cancel=ctx.cancel)
+            if self.config.dmd.vq_root:
+                root = torch.zeros(self.config.frame_dim, dtype=torch.bool)
+                root[:feats.ROOT_CHANNELS] = True
+                common["known"] = (self.bundle.vq.decode(tokens), root)
+            # no steps asked for: the model's own sampler; all steps asked for: full DDPM
+            steps = o.steps or self.config.dmd.sample_steps
+            if steps >= diffusion.num_steps or (o.steps is None and self.config.dmd.sampler == "ddpm"):
+                return diffusion.ddpm_sample(dmd.denoiser(tokens), shape, **common)
+            return diffusion.ddim_sample(dmd.denoiser(tokens), shape, steps=steps, **common)
+
+    # --- the whole job ------------------------------------------------------------------
+    def generate(self, segments: Sequence[Segment], options: Options | None = None,
+                 progress: ProgressFn | None = None, cancel: CancelFn | None = None) -> list[Motion]:
+        """One Motion per sample (options.samples), with tokens, segments and texts filled in."""
+        import torch
+
+        options = (options or Options()).validate()
+        segments = [s.validate(f"segment {i + 1}") for i, s in enumerate(segments)]
+        if not segments:
+            raise UDEError("nothing to generate: no segments given")
+        generator = torch.Generator().manual_seed(int(options.seed))
+        ctx = _Context(options, generator, progress or (lambda stage, fraction: None), cancel or (lambda: False))
+        b = options.samples
+        d = self.config.downsample
+        pieces, spans, prefix = [], [], None  # spans: (first frame, end frame, output frames, sync)
+        for i, seg in enumerate(segments):
+            ctx.progress(f"segment {i + 1}/{len(segments)}: {seg.kind}", 0.0)
+            sync = None
+            if seg.kind == "text":
+                toks = self._text_tokens(seg, prefix, ctx, b)
+                frames = toks.shape[1] * d
+            else:
+                raw = self._raw_audio_features(seg)
+                frames = raw.shape[0] // self.config.audio_per_token * d  # the music's length
+                if options.beat_sync:
+                    sync = beatsync.plan(music_beats(raw) / self.config.audio_fps, self.config.beat_sync_bpm)
+                if sync is not None:
+                    raw = beatsync.stretch_features(raw, sync.scale)
+                toks = self._audio_tokens(seg, raw, prefix, ctx, b)
+            first = spans[-1][1] if spans else 0
+            spans.append((first, first + toks.shape[1] * d, frames, sync))
+            pieces.append(toks)
+            prefix = toks[:, -PREFIX_TOKENS:]
+        tokens = torch.cat(pieces, dim=1)
+        frames = self._decode(tokens, ctx)
+        ctx.progress("decoding", 1.0)
+        mean = self._stat("motion_mean", self.config.frame_dim)
+        std = self._stat("motion_std", self.config.frame_dim)
+        frames = (frames * std + mean).numpy()
+        ends = np.cumsum([f for _, _, f, _ in spans])
+        kinds = [KIND_TEXT if s.kind == "text" else KIND_AUDIO for s in segments]
+        seg_frames = np.array([(e - f, e, k) for (_, _, f, _), e, k in zip(spans, ends, kinds)], dtype=np.int64)
+        texts = [s.prompt if s.kind == "text" else Path(s.path).name for s in segments]
+        motions = []
+        for j in range(b):
+            m = feats.decode(frames[j], self.frame_repr, fps=self.config.fps)
+            if any(sync is not None for *_, sync in spans):
+                m = beatsync.apply(m, spans, options.beat_accent)
+            m.tokens, m.segments, m.texts = tokens[j].numpy(), seg_frames, texts
+            if options.cleanup:
+                from ..post.cleanup import clean_motion
+
+                m = clean_motion(m)
+            motions.append(m)
+        return motions
+
+    # --- conveniences -----------------------------------------------------------------
+    def text(self, prompt: str, seconds: float = 4.0, **options) -> list[Motion]:
+        return self.generate([Segment("text", prompt=prompt, seconds=seconds)], Options(**options))
+
+    def audio(self, path: str, start: float | None = None, end: float | None = None, **options) -> list[Motion]:
+        return self.generate([Segment("audio", path=str(path), start=start, end=end)], Options(**options))
+

@@ -1,0 +1,203 @@
+"""The UTT stage: MATE + UTT by teacher forcing, then with the discriminator."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ude_core.errors import UDEError
+from ude_research.data.dataset import stratum_weights
+from ude_research.train.run import make_optimizer, optimizer_step
+from ude_research.train.tokens import TokenData, pick_rows, token_batch
+
+
+class TextCache:
+    """Frozen text encoder outputs per distinct string (fp16 on the CPU)."""
+
+    def __init__(self, encoder):
+        self.encoder, self.store = encoder, {}
+
+    def batch(self, texts: list[str], device):
+        import torch
+
+        missing = sorted({t for t in texts if t not in self.store})
+        for i in range(0, len(missing), 64):
+            part = missing[i:i + 64]
+            hidden, mask = self.encoder.encode(part)
+            for j, t in enumerate(part):
+                self.store[t] = hidden[j, : int(mask[j].sum())].half().cpu()
+        length = max(len(self.store[t]) for t in texts)
+        feats = torch.zeros(len(texts), length, self.encoder.dim)
+        mask = torch.zeros(len(texts), length, dtype=torch.bool)
+        for i, t in enumerate(texts):
+            h = self.store[t]
+            feats[i, : len(h)], mask[i, : len(h)] = h.float(), True
+        return feats.to(device), mask.to(device)
+
+
+def generator_module(mate, utt, per_token: int):
+    """MATE + UTT as one module, so DistributedDataParallel sees one forward per step."""
+    import torch.nn as nn
+
+    from ude_core.models.utt import audio_slots
+
+    class Generator(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.mate, self.utt = mate, utt
+
+        def forward(self, features, mask, modality, tokens):
+            glob, seq, seq_mask = self.mate(features, mask, modality)
+            slots = audio_slots(seq, per_token) if modality == "audio" else None
+            return glob, self.utt(glob, seq, seq_mask, tokens, slots=slots)
+
+    return Generator()
+
+
+class UTTStage:
+    def __init__(self, run, vq_key: str):
+        import torch
+
+        from ude_core.models.bundle import build_module, load_bundle
+
+        self.run, cfg, ds = run, run.cfg, run.ds
+        data = TokenData(run, vq_key)
+        self.tok, self.pools = data.tok, data.pools
+        ratio = min(max(run.opts.audio_ratio, 0.0), 1.0)
+        for s in ("train", "val"):  # --audio-ratio 0 or 1 trains (and validates) one modality only
+            if ratio == 0.0:
+                self.pools[s, "audio"] = []
+            if ratio == 1.0:
+                self.pools[s, "text"] = []
+        if not self.pools["train", "text"] and not self.pools["train", "audio"]:
+            raise UDEError(f"dataset {ds.root} has no training clip with "
+                           + ("music" if ratio == 1.0 else "text" if ratio == 0.0 else "text or music"))
+        self.p = {k: stratum_weights([ds.clips[i] for i in v], run.opts.balance) for k, v in self.pools.items()}
+        self.audio_ratio = 0.0 if not self.pools["train", "audio"] else 1.0 if not self.pools["train", "text"] \
+            else ratio
+        self.texts = None
+        if self.pools["train", "text"] or self.pools["val", "text"]:
+            from ude_core.conditions.text import load_text_encoder
+
+            enc = run.opts.text_encoder or load_text_encoder(cfg.text_encoder, run.opts.text_weights)
+            if enc.id != cfg.text_encoder or enc.dim != cfg.text_dim:
+                raise UDEError(f"config wants text encoder {cfg.text_encoder} ({cfg.text_dim}), "
+                               f"got {enc.id} ({enc.dim})")
+            self.texts = TextCache(enc.to(run.dist.device))
+        dev = run.dist.device
+        self.vq = load_bundle(run.out, only=("vq",), device=dev).vq.eval().requires_grad_(False)
+        torch.manual_seed(run.opts.seed)
+        self.mate = build_module("mate", cfg).to(dev).train()
+        self.utt = build_module("utt", cfg).to(dev).train()
+        self.disc = build_module("discriminator", cfg).to(dev).train()
+        self.gen_core = generator_module(self.mate, self.utt, cfg.audio_per_token)
+        # one modality per step: the other modality's input projection gets no gradient
+        self.gen = run.dist.wrap(self.gen_core, find_unused=True)
+        self.disc_ddp = run.dist.wrap(self.disc)
+        self.modules = {"mate": self.mate, "utt": self.utt, "discriminator": self.disc}
+        self.optimizers = {"gen": make_optimizer(self.gen_core, run.lr, run.opts.weight_decay),
+                           "disc": make_optimizer(self.disc, run.lr, run.opts.weight_decay, betas=(0.5, 0.9))}
+        self.adv = run.opts.adv and cfg.utt.adv_weight > 0
+        self.adv_start = run.opts.adv_start if run.opts.adv_start is not None else run.opts.steps // 5
+        self.used_adv = False
+
+    def condition(self, modality: str, rows: list[int], spans, rng):
+        """MATE input for the windows: one text per clip, or the music under the window."""
+        import torch
+
+        ds, dev = self.run.ds, self.run.dist.device
+        if modality == "text":
+            texts = []
+            for ci, _, _ in spans:
+                options = [t for t in ds.clips[ci].texts if t.strip()]
+                texts.append(options[int(rng.integers(0, len(options)))] if rng is not None else options[0])
+            return self.texts.batch(texts, dev)
+        per = self.run.cfg.audio_per_token
+        n = max(s[2] for s in spans) * per
+        audio = np.zeros((len(rows), n, ds.audio.shape[1]), np.float32)
+        mask = np.zeros((len(rows), n), bool)
+        for i, (ci, start, k) in enumerate(spans):
+            clip = ds.clips[ci]
+            a = clip.audio_start + start * per // self.run.cfg.downsample
+            chunk = np.asarray(ds.audio[a:a + k * per])
+            audio[i, :len(chunk)], mask[i, :len(chunk)] = ds.normalise_audio(chunk), True
+        return torch.from_numpy(audio).to(dev), torch.from_numpy(mask).to(dev)
+
+    def train_step(self, step: int, fresh_start: bool) -> dict:
+        import torch
+        import torch.nn.functional as F
+
+        from ude_core.models.discriminator import discriminator_loss, generator_loss
+
+        run = self.run
+        # the same modality on every process (a step-seeded draw), its own windows per process
+        modality = "audio" if np.random.default_rng((run.opts.seed, step)).random() < self.audio_ratio else "text"
+        size = (run.opts.audio_batch or run.opts.batch) if modality == "audio" else run.opts.batch
+        rows = pick_rows(self.tok, self.pools["train", modality], size, run.rng, self.p["train", modality])
+        tokens, tmask, spans = token_batch(run, self.tok, rows)
+        feats, fmask = self.condition(modality, rows, spans, run.rng)
+        glob, logits = self.gen(feats, fmask, modality, tokens)
+        ce = F.cross_entropy(logits[tmask], tokens[tmask])
+        acc = (logits.argmax(-1) == tokens)[tmask].float().mean()
+        out = {f"ce_{modality}": ce, f"acc_{modality}": acc}
+        loss = ce
+        adv = self.adv and step >= self.adv_start
+        if adv:
+            self.used_adv = True
+            # straight-through Gumbel-softmax: the decoder sees real codes, gradients the soft mix;
+            # padding gets the real tokens on both sides so it tells the discriminator nothing
+            probs = F.gumbel_softmax(logits, tau=1.0, hard=True)
+            probs = torch.where(tmask[..., None], probs, F.one_hot(tokens, probs.shape[-1]).to(probs))
+            fake = self.vq.decode_soft(probs)
+            self.disc.requires_grad_(False)
+            g_adv = generator_loss(self.disc(fake, glob.detach())[tmask])
+            self.disc.requires_grad_(True)
+            loss = loss + run.cfg.utt.adv_weight * g_adv
+            out["adv_g"] = g_adv
+        optimizer_step(loss, self.gen_core, self.optimizers["gen"], run.opts.grad_clip)
+        if adv:
+            with torch.no_grad():
+                # real side through the same decoder: the discriminator judges token sequences,
+                # not the VQ's reconstruction error, which the UTT cannot change
+                real = self.vq.decode(tokens)
+            g = glob.detach()
+            scores = self.disc_ddp(torch.cat([real, fake.detach()]), torch.cat([g, g]))
+            r, f = scores.chunk(2)
+            d_loss = discriminator_loss(r[tmask], f[tmask])
+            optimizer_step(d_loss, self.disc, self.optimizers["disc"], run.opts.grad_clip)
+            out["adv_d"] = d_loss
+        out["loss"] = loss
+        return out
+
+    def log_extra(self) -> dict:
+        return {}
+
+    def validate(self) -> dict:
+        import torch
+        import torch.nn.functional as F
+
+        run, out = self.run, {}
+        self.gen_core.eval()
+        with torch.no_grad():
+            for modality in ("text", "audio"):
+                clips = self.pools["val", modality][:64]
+                if not clips:
+                    continue
+                rows = [int(self.tok.rows(c)[0]) for c in clips]
+                ce, acc, count = 0.0, 0.0, 0
+                for i in range(0, len(rows), run.opts.batch):
+                    tokens, tmask, spans = token_batch(run, self.tok, rows[i:i + run.opts.batch])
+                    feats, fmask = self.condition(modality, rows[i:i + run.opts.batch], spans, None)
+                    _, logits = self.gen_core(feats, fmask, modality, tokens)
+                    k = int(tmask.sum())
+                    ce += float(F.cross_entropy(logits[tmask], tokens[tmask], reduction="sum"))
+                    acc += float((logits.argmax(-1) == tokens)[tmask].sum())
+                    count += k
+                out[f"val_ce_{modality}"], out[f"val_acc_{modality}"] = ce / count, acc / count
+        self.gen_core.train()
+        return out
+
+    def export(self) -> dict:
+        mods = {"mate": self.mate, "utt": self.utt}
+        if self.used_adv:
+            mods["discriminator"] = self.disc
+        return mods

@@ -1,0 +1,119 @@
+"""The VQ stage: the motion codebook (MQ) on random windows."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ude_core.errors import UDEError
+from ude_research.data.dataset import stratum_weights
+from ude_research.train.options import COLUMNS
+from ude_research.train.run import make_optimizer, optimizer_step
+
+
+class VQStage:
+    def __init__(self, run):
+        import torch
+
+        from ude_core.models.bundle import build_module
+
+        self.run = run
+        cfg, ds = run.cfg, run.ds
+        if run.window % cfg.downsample or run.window < cfg.downsample:
+            raise UDEError(f"--window {run.window} must be a positive multiple of {cfg.downsample} frames")
+        self.clips = [c for c in ds.split("train") if c.length >= run.window]
+        if not self.clips:
+            raise UDEError(f"no training clip in {ds.root} is as long as the {run.window}-frame window; "
+                           "use a smaller --window")
+        self.val_clips = [c for c in ds.split("val") if c.length >= run.window]
+        self.p = stratum_weights(self.clips, run.opts.balance)
+        torch.manual_seed(run.opts.seed)
+        self.vq = build_module("vq", cfg).to(run.dist.device).train()
+        self.model = run.dist.wrap(self.vq)
+        self.modules = {"vq": self.vq}
+        self.optimizers = {"vq": make_optimizer(self.vq, run.lr, run.opts.weight_decay)}
+        self.counts = torch.zeros(cfg.codebook_size, device=run.dist.device)
+        self.restarted = 0
+
+    def buffers(self) -> dict:
+        """Quantizer training state (usage since the last restart, restart pool), kept in the
+        checkpoint so a resumed run restarts the same codes an uninterrupted one would."""
+        q = self.vq.quantizer
+        return {"usage": q.usage, "pool": q.pool, "pool_filled": q.pool_filled}
+
+    def set_buffers(self, tensors: dict) -> None:
+        q = self.vq.quantizer
+        q.usage.copy_(tensors["usage"] if self.run.dist.main else 0 * tensors["usage"])
+        q.pool = tensors["pool"].clone()
+        q.pool_filled.copy_(tensors["pool_filled"])
+
+    def train_step(self, step: int, fresh_start: bool) -> dict:
+        import torch
+
+        run = self.run
+        b = run.ds.sample(self.clips, run.opts.batch, run.window, run.rng, self.p)
+        x = torch.from_numpy(b.motion).to(run.dist.device)
+        _, losses, idx = self.model(x)
+        optimizer_step(losses["loss"], self.vq, self.optimizers["vq"], run.opts.grad_clip)
+        self.counts += torch.bincount(idx.flatten(), minlength=self.counts.numel())
+        every = run.opts.restart_every
+        if (fresh_start and step == 0) or (every > 0 and (step + 1) % every == 0):
+            self.restarted += self._restart(step)
+        return {k: v for k, v in losses.items() if k in COLUMNS["vq"]}
+
+    def _restart(self, step: int) -> int:
+        """Restart codes dead on every process: usage summed, rank 0 picks, codebook broadcast."""
+        import torch
+
+        d, q = self.run.dist, self.vq.quantizer
+        d.sum_(q.usage)
+        n = 0
+        if d.main:
+            gen = torch.Generator(device=d.device).manual_seed(self.run.opts.seed * 100003 + step)
+            n = q.restart_dead_codes(generator=gen)
+        else:
+            q.usage.zero_()
+        if d.world > 1:
+            import torch.distributed as dist
+            dist.broadcast(q.codebook.data, 0)
+        return n
+
+    def log_extra(self) -> dict:
+        """Codebook usage over the steps since the last row (all processes)."""
+        from ude_core.models.vq import codebook_usage
+
+        counts = self.run.dist.sum_(self.counts.clone())
+        self.counts.zero_()
+        u = codebook_usage(histogram_indices(counts.round().long().cpu()), self.run.cfg.codebook_size)
+        out = {"usage": u["usage"], "perplexity": u["perplexity"], "restarted": self.restarted}
+        self.restarted = 0
+        return out
+
+    def validate(self) -> dict:
+        import torch
+
+        from ude_core.models.vq import codebook_usage
+
+        run = self.run
+        if not self.val_clips:
+            return {}
+        self.vq.eval()
+        rec, loss, idx_all = [], [], []
+        with torch.no_grad():
+            for i in range(4):
+                b = run.ds.sample(self.val_clips, run.opts.batch, run.window, np.random.default_rng(1000 + i))
+                _, losses, idx = self.vq(torch.from_numpy(b.motion).to(run.dist.device))
+                rec.append(float(losses["rec"]))
+                loss.append(float(losses["loss"]))
+                idx_all.append(idx.flatten().cpu())
+        self.vq.train()
+        usage = codebook_usage(torch.cat(idx_all), run.cfg.codebook_size)["usage"]
+        return {"val_loss": float(np.mean(loss)), "val_rec": float(np.mean(rec)), "val_usage": usage}
+
+    def export(self) -> dict:
+        return {"vq": self.vq}
+
+
+def histogram_indices(counts):
+    """A histogram back to indices, as codebook_usage takes indices."""
+    import torch
+    return torch.repeat_interleave(torch.arange(len(counts)), counts)
