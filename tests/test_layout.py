@@ -80,3 +80,17 @@ def test_extension_ships_engine_and_addon_only(tmp_path):
     assert {"blender_manifest.toml", "__init__.py", "pure/engine.py", "ude_core/inference/pipeline.py",
             "assets/ude-default/config.json"} <= files
     assert not [f for f in files if "ude_research" in f or f.startswith("tests/") or "/test_" in f]
+
+
+def test_research_commands_plug_into_ude_and_engine_commands_do_without_them(tmp_path):
+    import subprocess
+
+    code = ("import sys; from ude_core import cli\n"
+            f"assert cli.main(['convert', {str(tmp_path / 'missing.bvh')!r}, 'out.npz']) == 2\n"
+            "assert not [m for m in sys.modules if m.startswith('ude_research')], 'an engine command imported research'\n"
+            "names = set(cli.build_parser()._subparsers._group_actions[0].choices)\n"
+            "assert {'generate', 'convert', 'data', 'train', 'eval', 'bench'} <= names, names\n"
+            "print('OK')\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert r.stdout.strip().endswith("OK"), r.stdout + r.stderr
+    assert "missing.bvh: no such file" in r.stderr

@@ -277,7 +277,11 @@ def add_installed_commands(sub) -> None:
         add_parser(sub)
 
 
-def build_parser() -> argparse.ArgumentParser:
+ENGINE_COMMANDS = ("convert", "info", "generate", "init")
+
+
+def build_parser(installed: bool = True) -> argparse.ArgumentParser:
+    """The `ude` parser; `installed=False` leaves out the installed commands (and their imports)."""
     p = argparse.ArgumentParser(prog="ude", description="UDE: text and music drive human motion.")
     sub = p.add_subparsers(dest="command", required=True)
 
@@ -308,15 +312,18 @@ def build_parser() -> argparse.ArgumentParser:
     n.add_argument("--force", action="store_true", help="replace an existing bundle folder")
     n.set_defaults(func=cmd_init)
 
-    add_installed_commands(sub)
+    if installed:
+        add_installed_commands(sub)
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     from .errors import user_warnings
 
-    parser = build_parser()
-    a = parser.parse_args(argv)
+    args = sys.argv[1:] if argv is None else argv
+    # an engine command needs none of the installed ones: skip finding and importing them
+    parser = build_parser(installed=not (args and args[0] in ENGINE_COMMANDS))
+    a = parser.parse_args(args)
     # the user's warnings (a prompt cut short) are one line, like errors
     with user_warnings(lambda line: print(f"ude: warning: {line}", file=sys.stderr)):
         try:

@@ -1,1 +1,1 @@
-""""""
+"""The conditions: frozen text encoders and the music features."""

@@ -1,1 +1,1 @@
-""""""
+"""Post-processing of generated motion: planted feet, beat sync, time warps."""

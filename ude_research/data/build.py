@@ -5,7 +5,7 @@ Sources (shared/data/README.md): Bandai Namco Research Motion Dataset 1 and 2
 ASF-named skeletons) and `iclone/` (Character Creator, a T-pose prepended as frame 0).
 Either the `.tar.xz` archives or their extracted folders are accepted.
 
-Each clip is retargeted onto SMPL-24 (`retarget.bvh_to_motion`, at CMU's true capture
+Each clip is retargeted onto SMPL-24 (`ude_core.io.bvh_to_smpl.bvh_to_motion`, at CMU's true capture
 rate from `CMU data.csv`), its root translation scaled from the source body's leg
 length to SMPL's (otherwise a tall source body slides its SMPL feet), glitch frames at
 its ends trimmed, resampled to 20 fps, canonicalised, and mirrored for augmentation.
@@ -13,7 +13,7 @@ Texts are built from the labels (several phrasings, a few held out of training) 
 from CMU's descriptions. Clips are split 85/7.5/7.5 by clip, stratified by content,
 deterministic by seed; a mirror (and any music pairing) stays in its original's split,
 and a rebuild keeps an existing `splits.json`. Dance and rhythmic clips are paired with
-synthetic music by `music.pair_with_music`. Every clip that fails is reported in
+synthetic music by `music_pairs.pair_with_music`. Every clip that fails is reported in
 `report.json` and on stdout.
 """
 
@@ -52,7 +52,7 @@ class BuildConfig:
     music: bool = True
     music_tempos: int = 8  # pairings per dance clip (and per mirror)
     music_rhythmic: int = 700  # rhythmic clips (walks, runs) paired once each, at most
-    music_spread: float = 0.3  # tempo up to +-30 % off the motion's own (music.pair_with_music)
+    music_spread: float = 0.3  # tempo up to +-30 % off the motion's own (music_pairs.pair_with_music)
     frame_repr: str = "rot6d"
 
 
@@ -316,7 +316,7 @@ def _info(cfg, report) -> dict:
         "text_templates": {**TEMPLATES, **CMU_TEMPLATES},
         "held_out_templates": {k: ({**TEMPLATES, **CMU_TEMPLATES})[k] for k in HELD_OUT_TEMPLATES + HELD_OUT_CMU},
         "held_out_note": "held-out phrasings appear only in val/test clips (tags.heldout_texts)",
-        "processing": ["retarget to SMPL-24 (retarget.bvh_to_motion)",
+        "processing": ["retarget to SMPL-24 (bvh_to_smpl.bvh_to_motion)",
                        "CMU: true frame rate from CMU data.csv; the T-pose frame 0 of both CMU conversions dropped",
                        "root translation scaled by SMPL leg length / source leg length",
                        "root-teleport frames at clip ends trimmed", "resampled to 20 fps",
@@ -326,7 +326,7 @@ def _info(cfg, report) -> dict:
                   "genres": sorted(GENRES),
                   "bpm_range": [70, 180], "pairs": report["music"].get("pairs", 0),
                   "pairing": "motion time-warped so its kinematic beats land on the music's beats "
-                             "(music.pair_with_music)"},
+                             "(music_pairs.pair_with_music)"},
         "dedup_policy": report["dedup_policy"],
     }
 
@@ -360,7 +360,7 @@ def _summary(r: dict) -> str:
 # --- command line -----------------------------------------------------------------------
 
 def add_data_parser(subparsers) -> None:
-    """Register `ude data build ...` on the `ude` command's subparsers."""
+    """Register `ude data build|humanml3d|aistpp` on the `ude` command's subparsers."""
     data = subparsers.add_parser("data", help="build the processed training set")
     sub = data.add_subparsers(dest="data_command", required=True)
     b = sub.add_parser("build", help="convert the Bandai Namco / CMU archives into a dataset folder")
@@ -378,6 +378,9 @@ def add_data_parser(subparsers) -> None:
                    help="how far a paired tempo may lie from the motion's own, as a fraction (default 0.3)")
     b.add_argument("--no-music", action="store_true", help="skip the music pairing")
     b.set_defaults(func=cmd_data_build)
+    from ude_research.data.humanml3d_aistpp import add_parsers
+
+    add_parsers(sub)
 
 
 def cmd_data_build(a) -> int:

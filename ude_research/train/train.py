@@ -42,7 +42,6 @@ vq 0.4 (64-frame windows); utt text 0.45, or 1.65 with the adversarial loss (the
 decoder's backward at 160 frames and the discriminator); utt music 3.3 for batch 8 (0.4 s
 a window: the MATE condition is 481 positions), 17 for batch 32; dmd 1.5 (160 frames).
 Hence --audio-batch.
-
 """
 
 from __future__ import annotations

@@ -330,3 +330,28 @@ def load_aistpp(root: str | Path, out: str | Path, *, seed: int = 0, min_frames:
     info = {"source": "AIST++", "fps": 20.0, "skipped": len(skipped),
             "licence": "AIST++ annotations: CC BY 4.0; AIST Dance Video Database terms apply to the music"}
     return _save(Path(out), items, info, seed, log), skipped
+
+
+# --- command line ------------------------------------------------------------------------
+
+def add_parsers(data_subparsers) -> None:
+    """`ude data humanml3d` and `ude data aistpp`, beside `ude data build`."""
+    h = data_subparsers.add_parser("humanml3d", help="a dataset folder from a local copy of HumanML3D")
+    h.add_argument("--root", required=True, help="the HumanML3D folder (texts/, new_joints/, index.csv)")
+    h.add_argument("--smpl-dir", help="one AMASS-layout ID.npz of SMPL poses per clip")
+    h.add_argument("--amass-root", help="the AMASS tree that HumanML3D's index.csv points into")
+    h.add_argument("--out", required=True, help="dataset folder to write")
+    h.add_argument("--seed", type=int, default=0)
+    h.set_defaults(func=lambda a: _report(load_humanml3d(a.root, a.out, smpl_dir=a.smpl_dir,
+                                                         amass_root=a.amass_root, seed=a.seed)))
+    s = data_subparsers.add_parser("aistpp", help="a dataset folder with music from a local copy of AIST++")
+    s.add_argument("--root", required=True, help="the AIST++ folder (motions/, wav/, splits/)")
+    s.add_argument("--out", required=True, help="dataset folder to write")
+    s.add_argument("--seed", type=int, default=0)
+    s.set_defaults(func=lambda a: _report(load_aistpp(a.root, a.out, seed=a.seed)))
+
+
+def _report(result) -> int:
+    ds, skipped = result
+    print(f"{ds.root}: {len(ds.clips)} clips, {len(skipped)} skipped")
+    return 0

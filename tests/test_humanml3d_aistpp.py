@@ -6,7 +6,7 @@ import pickle
 import numpy as np
 import pytest
 
-from ude_research.data import public_datasets as P
+from ude_research.data import humanml3d_aistpp as P
 from ude_research.data.dataset import AUDIO_PER_FRAME, MotionDataset
 from ude_core.errors import UDEError
 
@@ -93,6 +93,11 @@ def test_humanml3d_loader(tmp_path):
     ds, skipped = P.load_humanml3d(root, tmp_path / "out", smpl_dir=root / "smpl", log=lambda m: None)
     names = {c.name: c for c in ds.clips}
     assert set(names) == {"000001", "000001_1-2", "M000001"}
+    from ude_core import cli  # the same through `ude data humanml3d`
+
+    assert cli.main(["data", "humanml3d", "--root", str(root), "--smpl-dir", str(root / "smpl"),
+                     "--out", str(tmp_path / "cli")]) == 0
+    assert sorted(c.name for c in MotionDataset.load(tmp_path / "cli").clips) == sorted(names)
     assert names["000001"].length == 60 and names["000001_1-2"].length == 20
     assert names["000001"].texts == ["a person walks forward.", "someone strides ahead with the left foot first."]
     assert all(c.split == "train" for c in ds.clips)  # the mirror follows its original in train.txt
@@ -168,4 +173,8 @@ def test_aistpp_refuses_a_malicious_pickle(tmp_path):
     (root / "motions" / "gBR_sBM_cAll_d04_mBR0_ch01.pkl").write_bytes(pickle.dumps(_Evil(target)))
     with pytest.raises(UDEError, match="no clip"):
         P.load_aistpp(root, tmp_path / "out", log=lambda m: None)
+    assert not os.path.exists(target)
+    from ude_core import cli  # `ude data aistpp` says so in one line
+
+    assert cli.main(["data", "aistpp", "--root", str(root), "--out", str(tmp_path / "cli")]) == 2
     assert not os.path.exists(target)
