@@ -3,9 +3,10 @@
 The engine (`ude_core`) never touches bpy; this package is the thin Blender layer
 over it. Each module owns a `classes` tuple and its own register/unregister.
 
-Pure modules (no bpy; unit-tested directly): engine, retarget, mapping, smpl_rig,
-smpl_body, timeline, worker. Blender modules: blender_rig, keys, sequencer, apply, props,
-ops, ui, prefs, and batch (`python -m ude_blender.batch`, headless).
+The modules here are the Blender layer: blender_rig, keys, sequencer, apply, props, ops,
+ui, prefs, and batch (`python -m ude_blender.batch`, headless). What needs no bpy lives
+in `pure/` and is unit-tested without Blender: engine (finds the engine), rig_retarget,
+mapping, smpl_rig, smpl_body, timeline, worker.
 """
 
 _modules: tuple = ()

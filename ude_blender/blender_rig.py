@@ -1,6 +1,6 @@
 """Armatures in Blender: read a rig's rest pose, build the SMPL-24 armature and its body.
 
-The thin bpy side of retarget.py and smpl_rig.py: everything numeric happens there.
+The thin bpy side of pure/rig_retarget.py and pure/smpl_rig.py: everything numeric happens there.
 """
 
 from __future__ import annotations

@@ -11,7 +11,7 @@ bones and retargeting them onto a generated Rigify rig.
 pipeline's `recompute`): no KV-cache, every audio window encoded on its own and sampled
 over the whole sequence. Fast and reference paths are run with the same seed and their
 outputs compared, so each speed-up comes with its proof that results did not change.
-The authors' own numbers on a two-core machine (issue 8) are printed beside ours.
+The authors' published numbers for their release (two cores, fp32) are printed beside ours.
 
 Timings are the best of a few runs for short items and a single run for long ones; the
 machine's load average and any `ude train` running beside are recorded, since on a

@@ -78,7 +78,7 @@ def run(out: Path, model: str | None = None) -> list[Path]:
     if blend:
         written.append(blend)
     if not trained:
-        print("note: train a model (see README) or install one to get real motion")
+        print("note: train a model (docs/training.md) or install one to get real motion")
     return written
 
 

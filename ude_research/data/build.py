@@ -33,7 +33,7 @@ import numpy as np
 
 from ude_core.errors import UDEError, atomic_output
 from ude_core.motion.motion import swap_left_right
-from ude_research.data.card import model_card
+from ude_research.data.card import data_card
 from ude_research.data.convert import TARGET_FPS, convert_worker, dominant_side, one_line, smpl_leg_length
 from ude_research.data.sources import BANDAI_LICENCE, CMU_LICENCE, SourceClip, list_clips, locate_sources
 from ude_research.data.splits import FRACTIONS, assign_splits, read_existing_splits, stratum
@@ -265,7 +265,7 @@ def _build(cfg, out, specs, notes, t_start, log):
     with atomic_output(out / "report.json") as tmp:
         tmp.write_text(json.dumps(report, indent=1))
     with atomic_output(out / "MODEL_CARD_DATA.md") as tmp:
-        tmp.write_text(model_card(report))
+        tmp.write_text(data_card(report))
     log(_summary(report))
     return report
 

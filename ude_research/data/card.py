@@ -6,8 +6,9 @@ from ude_research.data.convert import TARGET_FPS
 from ude_research.data.sources import BANDAI_LICENCE, CMU_LICENCE
 
 
-def model_card(r: dict) -> str:
-    """The data section of the model card, from a build report."""
+def data_card(r: dict) -> str:
+    """The data card (MODEL_CARD_DATA.md in the dataset folder), from a build report: the
+    data section of a model trained on it."""
     out = ["# Model card: training data", "",
            "## Sources and licences", "",
            f"- **{BANDAI_LICENCE['name']}** — licence **{BANDAI_LICENCE['licence']}**. Attribution: "

@@ -243,7 +243,7 @@ def evaluate(opts: EvalOptions, text_encoder=None) -> dict:
 
     return {
         "format": FORMAT, "format_version": FORMAT_VERSION,
-        "model": str(model_dir), "data": str(ds.root), "split": opts.split,
+        "model": model_dir.name, "data": ds.root.name, "split": opts.split,  # names: the file ships with the model
         "options": {k: v for k, v in asdict(opts).items() if k not in ("data", "model", "text_weights")}
                    | {"samples_per_clip": 1, "top_k": bundle.config.top_k if opts.top_k is None else opts.top_k},
         "clips": {"text": len(text), "music": len(music), "skipped": skipped,

@@ -388,7 +388,7 @@ def train_evaluator(ds, out: str | Path | None, config: EvaluatorConfig | None =
     model.eval().cpu()
     tail = max(1, min(100, len(losses) // 5))
     meta = {"training": {
-        "data": str(ds.root), "split": "train", "split_key": split_key(ds, "train"),
+        "data": ds.root.name, "split": "train", "split_key": split_key(ds, "train"),
         "clips": len(clips), "texts": len(texts), "steps": step, "batch": o.batch,
         "seconds": round(time.monotonic() - start, 1), "seed": o.seed,
         "loss": round(float(np.mean(losses[-tail:])), 4),
