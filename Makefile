@@ -1,4 +1,4 @@
-# make setup: .venv with everything, from nothing (torch comes from this machine's wheel store).
+# make setup: .venv with everything, from nothing (pip finds torch 2.14.1 and torchvision 0.29.1 in its configured wheel folder or index).
 # make test:  setup + the whole test suite.   make demo: setup + the main job on the built-in model.
 PY      := .venv/bin/python
 STAMP   := .venv/.installed
