@@ -72,14 +72,33 @@ def test_pip_command_installs_into_the_user_folder_and_keeps_blenders_numpy(tmp_
 
 def test_install_progress_and_failure_are_reported(tmp_path):
     import ude_blender.prefs as prefs
-    from ude_blender.pure.worker import Job
+    from ude_blender.pure.worker import Task
 
     fake_pip = [sys.executable, "-c", "print('Collecting torch'); print('Collecting numpy'); "
                 "print('Installing collected packages: torch'); import sys; sys.exit({code})",
                 "--target", str(tmp_path)]
-    ok = Job(lambda p, c: prefs.run_install([a.format(code=0) for a in fake_pip], p, c)).start().wait(60)
+    ok = Task(lambda p, c: prefs.run_install([a.format(code=0) for a in fake_pip], p, c)).start().wait(60)
     stages = [m.stage for m in ok if m.kind == "progress"]
     assert stages[0] == "starting pip" and "Collecting torch" in stages and stages[-1] == "done"
     assert ok[-1].kind == "done" and str(tmp_path) in ok[-1].result
-    bad = Job(lambda p, c: prefs.run_install([a.format(code=3) for a in fake_pip], p, c)).start().wait(60)
+    bad = Task(lambda p, c: prefs.run_install([a.format(code=3) for a in fake_pip], p, c)).start().wait(60)
     assert bad[-1].kind == "error" and bad[-1].error.startswith("pip failed (exit 3)")
+
+
+def test_preferences_timer_shows_the_install_outcome(tmp_path, monkeypatch):
+    """The preferences' timer drains the pip task: progress while it runs, then its last
+    line as the message, the task gone and the timer ended."""
+    import ude_blender.prefs as prefs
+    from ude_blender.pure.worker import Task
+
+    monkeypatch.setattr(prefs, "STATE", prefs.DepsState(checked=True))
+    added = []
+    monkeypatch.setattr(prefs, "add_deps_to_path", lambda: added.append(1))
+    for code, message in ((0, str(tmp_path)), (3, "pip failed (exit 3)")):
+        cmd = [sys.executable, "-c", f"print('Collecting torch'); import sys; sys.exit({code})",
+               "--target", str(tmp_path)]
+        prefs.STATE.task = task = Task(lambda p, c: prefs.run_install(cmd, p, c)).start()
+        task.thread.join(60)
+        assert prefs._drain_install() is None and prefs.STATE.task is None
+        assert message in prefs.STATE.message and prefs.STATE.stage
+    assert added == [1] and not prefs.STATE.checked  # only the successful install re-checks

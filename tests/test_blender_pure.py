@@ -12,7 +12,6 @@ from ude_blender.pure import mapping as mp
 from ude_blender.pure import rig_retarget as retarget, smpl_rig, timeline, worker
 from ude_core.motion import rotations as rot
 from ude_core.errors import UDEError
-from ude_core.motion.motion import Motion
 from ude_core.motion.skeleton import JOINT_NAMES, PARENTS, Skeleton, forward_kinematics
 
 PRESETS = mp.load_presets(mp.bundled_dir())
@@ -328,7 +327,7 @@ def test_worker_reports_progress_and_result():
             progress("step", i / 3)
         return 42
 
-    msgs = worker.Job(work).start().wait(5)
+    msgs = worker.Task(work).start().wait(5)
     assert [m.kind for m in msgs] == ["progress"] * 3 + ["done"] and msgs[-1].result == 42
 
 
@@ -339,9 +338,9 @@ def test_worker_turns_exceptions_into_one_line(capsys):
     def bug(progress, cancelled):
         raise KeyError("x\ny")
 
-    (m,) = worker.Job(bad_input).start().wait(5)
+    (m,) = worker.Task(bad_input).start().wait(5)
     assert m.kind == "error" and m.error == "song.wav: not an audio file"
-    (m,) = worker.Job(bug).start().wait(5)
+    (m,) = worker.Task(bug).start().wait(5)
     assert m.kind == "error" and m.error.startswith("internal error (KeyError") and "\n" not in m.error
 
 
@@ -352,7 +351,7 @@ def test_worker_cancel_stops_within_a_second():
             progress("working", i / 1000)  # raises once cancelled
         return "finished"
 
-    job = worker.Job(slow).start()
+    job = worker.Task(slow).start()
     time.sleep(0.1)
     t = time.perf_counter()
     job.cancel()
@@ -362,13 +361,75 @@ def test_worker_cancel_stops_within_a_second():
 
 
 def test_engine_cancelled_counts_as_cancelled():
-    from ude_core import errors
+    """The engine's own Cancelled (pipeline and diffusion sampler) ends a task as cancelled;
+    another exception that only shares the class name is an error like any other."""
+    from ude_blender.pure import engine
+    from ude_core.errors import Cancelled
+    from ude_core.models.diffusion import GaussianDiffusion
 
-    def work(progress, cancelled):
-        raise getattr(errors, "Cancelled", type("Cancelled", (UDEError,), {}))("generation cancelled")
+    assert engine.errors.Cancelled is Cancelled  # the engine the add-on found is this one
 
-    (m,) = worker.Job(work).start().wait(5)
+    def sampler_cancelled(progress, cancelled):  # the diffusion sampler's cancel hook, for real
+        return GaussianDiffusion(4).ddim_sample(lambda x, t: x, (1, 4, 2), steps=2, cancel=lambda: True)
+
+    (m,) = worker.Task(sampler_cancelled).start().wait(5)
     assert m.kind == "cancelled"
+
+    def cancelled_here(progress, cancelled):
+        raise Cancelled("generation cancelled")
+
+    (m,) = worker.Task(cancelled_here).start().wait(5)
+    assert m.kind == "cancelled"
+
+    look_alike = type("Cancelled", (UDEError,), {})
+
+    def impostor(progress, cancelled):
+        raise look_alike("generation cancelled")
+
+    (m,) = worker.Task(impostor).start().wait(5)
+    assert m.kind == "error" and m.error == "generation cancelled"
+    assert engine.is_cancelled_error(Cancelled("x")) and not engine.is_cancelled_error(look_alike("x"))
+
+
+class FakeTask:
+    """What `drain` reads of a Task: its queued messages."""
+
+    def __init__(self, *messages):
+        self.messages = list(messages)
+
+    def poll(self):
+        out, self.messages = self.messages, []
+        return out
+
+
+def drain_calls(task, interval=0.1):
+    calls = []
+    nxt = worker.drain(task, lambda stage, f: calls.append(("progress", stage, f)),
+                       lambda result: calls.append(("done", result)), lambda line: calls.append(("error", line)),
+                       lambda: calls.append(("cancelled",)), interval)
+    return nxt, calls
+
+
+def test_drain_dispatches_until_the_final_message():
+    M = worker.Message
+    assert drain_calls(None) == (None, [])  # no task: the timer ends
+    assert drain_calls(FakeTask(), 0.25) == (0.25, [])  # nothing yet: ask again later
+    task = FakeTask(M("progress", "a", 0.1), M("progress", "b", 0.5))
+    assert drain_calls(task) == (0.1, [("progress", "a", 0.1), ("progress", "b", 0.5)])
+    assert drain_calls(FakeTask(M("progress", "a", 0.9), M("done", result=7))) == \
+        (None, [("progress", "a", 0.9), ("done", 7)])
+    assert drain_calls(FakeTask(M("error", error="bad file"))) == (None, [("error", "bad file")])
+    assert drain_calls(FakeTask(M("cancelled"))) == (None, [("cancelled",)])
+
+
+def test_drain_reads_a_real_task_to_its_end():
+    def work(progress, cancelled):
+        progress("half", 0.5)
+        return "ok"
+
+    task = worker.Task(work).start()
+    task.thread.join(5)
+    assert drain_calls(task) == (None, [("progress", "half", 0.5), ("done", "ok")])
 
 
 def test_stand_in_body_is_closed_and_bound():

@@ -94,7 +94,8 @@ def test_config_from_dict_is_strict():
 
 
 def test_parameter_counts_near_the_release():
-    """REFERENCE §1: VQ decoder 42 M, UTT 28 M, DMD 35 M, MATE 19 M (built on the meta device)."""
+    """The authors' demo release: VQ decoder 42 M, UTT 28 M, DMD 35 M, MATE 19 M parameters
+    (built on the meta device)."""
     cfg = paper_config()
     with torch.device("meta"):
         vq, mate, utt, dmd = (build_module(n, cfg) for n in ("vq", "mate", "utt", "dmd"))
@@ -261,9 +262,9 @@ def test_saving_is_atomic_and_replaces_only_bundles(tmp_path):
 
     wrong = tiny_config()
     wrong.vq.width = 24
-    with pytest.raises(UDEError, match="does not match the config"):
+    with pytest.raises(ValueError, match="does not match the config"):
         save_bundle(tmp_path / "w", cfg, {"vq": build_module("vq", wrong)}, stats_for(cfg), "card")
-    with pytest.raises(UDEError, match="unknown bundle module"):
+    with pytest.raises(ValueError, match="unknown bundle module"):
         save_bundle(tmp_path / "w", cfg, {"gpt": build_module("vq", cfg)}, stats_for(cfg), "card")
     assert not (tmp_path / "w").exists()
 

@@ -6,9 +6,9 @@ import pytest
 import torch
 
 from ude_core.models.config import DMDConfig, default_config, paper_config
-from ude_core.models.diffusion import GaussianDiffusion, SamplingCancelled
+from ude_core.models.diffusion import GaussianDiffusion
 from ude_core.models.dmd import DMD
-from ude_core.errors import UDEError
+from ude_core.errors import Cancelled, UDEError
 
 D, K = 12, 32
 
@@ -28,7 +28,7 @@ def test_linear_schedule_and_alpha_bar():
     assert diff.alpha_bar[-1].item() < 1e-4  # x_T is essentially pure noise
     cos = GaussianDiffusion(100, "cosine")
     assert (cos.betas > 0).all() and (cos.betas <= 0.999).all()
-    with pytest.raises(UDEError):
+    with pytest.raises(ValueError, match="schedule"):
         GaussianDiffusion(10, "quadratic")
 
 
@@ -96,7 +96,7 @@ def test_ddim_timesteps_are_evenly_spaced():
         assert len(ts) == steps and ts[-1] == 999 and len(set(ts)) == steps
         if steps > 1:
             assert ts[0] == 0 and max(b - a for a, b in zip(ts, ts[1:])) - min(b - a for a, b in zip(ts, ts[1:])) <= 1
-    with pytest.raises(UDEError):
+    with pytest.raises(ValueError, match="DDIM steps"):
         diff.ddim_timesteps(1001)
 
 
@@ -163,7 +163,7 @@ def test_progress_and_cancel():
     diff.ddim_sample(eps, (2, 3), steps=7, progress=lambda i, n: seen.append((i, n)))
     assert seen == [(i, 7) for i in range(1, 8)]
     calls = []
-    with pytest.raises(SamplingCancelled):
+    with pytest.raises(Cancelled):
         diff.ddpm_sample(eps, (2, 3), cancel=lambda: calls.append(1) or len(calls) > 3)
     assert len(calls) == 4
 
@@ -197,7 +197,7 @@ def test_condition_is_cached_and_broadcasts():
         assert torch.allclose(fn(x, t), direct, atol=1e-5)
         other = dmd(x, t, (tokens + 1) % K)
     assert not torch.allclose(other, direct, atol=1e-4)  # the tokens condition the output
-    with pytest.raises(UDEError):
+    with pytest.raises(ValueError, match="out of range"):
         dmd.condition(torch.full((1, 3), K))
 
 
@@ -297,7 +297,7 @@ def test_velocity_term_penalises_jitter_not_an_offset():
     smooth = diff.training_loss(lambda x, tt: x0 + 0.1, x0, t=t, vel_weight=1.0)
     jitter = diff.training_loss(lambda x, tt: x0 + 0.1 * flip, x0, t=t, vel_weight=1.0)
     assert smooth.item() == pytest.approx(0.01) and jitter.item() == pytest.approx(0.01 + 0.04)
-    with pytest.raises(UDEError):
+    with pytest.raises(ValueError, match="prediction"):
         GaussianDiffusion(10, prediction="velocity")
     with pytest.raises(UDEError):
         default_config().__class__.from_dict({**default_config().to_dict(),
@@ -334,7 +334,7 @@ def test_frame_condition_puts_each_token_under_its_frames():
         cond = dmd.condition(tokens)
         assert cond.per_frame.shape == (1, 24, 32) and cond.pooled.shape == (1, 32)
         assert torch.allclose(dmd.denoiser(tokens)(x, t), dmd(x, t, tokens.expand(3, -1)), atol=1e-5)
-        with pytest.raises(UDEError, match="6 tokens cover 24 frames, not 20"):
+        with pytest.raises(ValueError, match="6 tokens cover 24 frames, not 20"):
             dmd(x[:, :20], t, tokens)
     assert tiny_dmd().condition(tokens).per_frame is None  # the paper's DMD: the pooled vector only
 

@@ -6,8 +6,8 @@ import torch.nn.functional as F
 
 from ude_core.models.config import MATEConfig, UTTConfig, default_config, paper_config
 from ude_core.models.discriminator import Discriminator, discriminator_loss, generator_loss
-from ude_core.errors import UDEError
 from ude_core.models.mate import MATE
+from ude_core.models import utt as utt_module
 from ude_core.models.utt import UTT, filter_logits, sample_logits
 
 K, W = 32, 32
@@ -20,6 +20,20 @@ def tiny_mate():
 def tiny_utt(**kw):
     cfg = UTTConfig(width=W, heads=4, layers=2, block_size=24, max_cond_len=64, noise_dim=8, dropout=0.0, **kw)
     return UTT(cfg, codebook_size=K, cond_dim=W)
+
+
+def drawn_logits(monkeypatch, run):
+    """(what `run()` returns, the logits (B, steps, K) each sampling step drew from)."""
+    seen, real = [], utt_module.sample_logits
+
+    def spy(logits, *args, **kw):
+        seen.append(logits.clone())
+        return real(logits, *args, **kw)
+
+    with monkeypatch.context() as m:
+        m.setattr(utt_module, "sample_logits", spy)
+        out = run()
+    return out, torch.stack(seen, dim=1)
 
 
 def condition(b=2, length=6, seed=0):
@@ -49,11 +63,11 @@ def test_mate_shapes_and_padding():
 
 def test_mate_rejects_bad_input():
     mate = tiny_mate()
-    with pytest.raises(UDEError, match="modality"):
+    with pytest.raises(ValueError, match="modality"):
         mate(torch.randn(1, 3, 10), None, "video")
-    with pytest.raises(UDEError, match="exceeds"):
+    with pytest.raises(ValueError, match="exceeds"):
         mate(torch.randn(1, 64, 438), None, "audio")
-    with pytest.raises(UDEError, match="438"):
+    with pytest.raises(ValueError, match="438"):
         mate(torch.randn(1, 3, 10), None, "audio")
 
 
@@ -68,9 +82,10 @@ def test_shapes_of_both_presets(make):
         glob, seq, mask = mate(torch.randn(1, 9, cfg.text_dim), None, "text")
         tokens = torch.randint(0, cfg.codebook_size, (1, 5))
         assert utt(glob, seq, mask, tokens).shape == (1, 5, cfg.codebook_size)
-        assert utt.logits_for_next(glob, seq, mask, tokens).shape == (1, cfg.codebook_size)
         out = utt.sample(glob, seq, mask, 3, prefix=tokens[:, :2], generator=torch.Generator().manual_seed(0))
         assert out.shape == (1, 5)
+        caches, cond_mask = utt.condition_cache(glob, seq, mask, torch.zeros(1, cfg.utt.noise_dim))
+        assert utt.sample_after(caches, cond_mask, 3, prefix=tokens[:, :2]).shape == (1, 5)
         assert disc(torch.randn(1, 20, cfg.frame_dim), glob).shape == (1, 5)
 
 
@@ -124,17 +139,30 @@ def test_padding_positions_do_not_matter():
     assert torch.allclose(short, utt(glob, seq, mask, tokens)[1:], atol=1e-5)
 
 
-def test_logits_for_next_matches_teacher_forcing():
+@pytest.mark.parametrize("path", ["cache", "recompute", "condition_cache"])
+def test_sampling_draws_from_the_teacher_forced_logits(monkeypatch, path):
+    """Each token generation draws (KV-cached, recomputed, or after a condition cache as
+    the music window runs) comes from the logits that teacher forcing gives the tokens
+    drawn before it: training and generation see the same model."""
     torch.manual_seed(0)
     utt = tiny_utt().eval()
     glob, seq, mask = condition()
-    tokens = torch.randint(0, K, (2, 7))
-    full = utt(glob, seq, mask, tokens)
-    for i in range(7):
-        assert torch.allclose(utt.logits_for_next(glob, seq, mask, tokens[:, :i]), full[:, i], atol=1e-5)
-    # one sliding-window step, greedy, is the argmax of that logit
-    nxt = utt.sample(glob, seq, mask, 1, prefix=tokens[:, :3], z=torch.zeros(2, 8), temperature=0.0)[:, -1]
-    assert torch.equal(nxt, full[:, 3].argmax(-1))
+    prefix, z = torch.randint(0, K, (2, 3)), torch.zeros(2, 8)
+
+    def run():
+        gen = torch.Generator().manual_seed(7)
+        if path == "condition_cache":
+            caches, cond_mask = utt.condition_cache(glob, seq, mask, z)
+            return utt.sample_after(caches, cond_mask, 7, prefix=prefix, generator=gen)
+        return utt.sample(glob, seq, mask, 7, prefix=prefix, z=z, generator=gen, use_cache=path == "cache")
+
+    out, drawn = drawn_logits(monkeypatch, run)
+    assert out.shape == (2, 10) and torch.equal(out[:, :3], prefix) and drawn.shape == (2, 7, K)
+    forced = utt(glob, seq, mask, out, z=z)
+    assert torch.allclose(drawn, forced[:, 3:], atol=1e-5)
+    # greedy: each new token is the argmax of its teacher-forced logit
+    greedy = utt.sample(glob, seq, mask, 7, prefix=prefix, z=z, temperature=0.0)
+    assert torch.equal(greedy[:, 3:], utt(glob, seq, mask, greedy, z=z)[:, 3:].argmax(-1))
 
 
 def test_noise_branch_moves_the_condition():
@@ -189,9 +217,9 @@ def test_sampling_is_seeded_and_varies_with_the_seed():
 def test_sample_limits():
     utt = tiny_utt()
     glob, seq, mask = condition()
-    with pytest.raises(UDEError, match="block size|at most"):
+    with pytest.raises(ValueError, match="block size|at most"):
         utt.sample(glob, seq, mask, 20, prefix=torch.zeros(2, 5, dtype=torch.long))
-    with pytest.raises(UDEError, match="out of range"):
+    with pytest.raises(ValueError, match="out of range"):
         utt.sample(glob, seq, mask, 2, prefix=torch.full((2, 1), K))
     out = utt.sample(glob, seq, mask, 0, prefix=torch.ones(2, 3, dtype=torch.long))
     assert torch.equal(out, torch.ones(2, 3, dtype=torch.long))
@@ -241,7 +269,7 @@ def test_discriminator_scores_patches_and_losses():
     assert scores.shape == (3, 4)
     assert not torch.allclose(disc(x, glob + 1), scores)  # conditional on the global embedding
     assert discriminator_loss(scores, scores).item() > 0 and generator_loss(scores).item() > 0
-    with pytest.raises(UDEError):
+    with pytest.raises(ValueError, match="discriminator expects"):
         disc(torch.randn(1, 15, 12), glob[:1])
 
 
@@ -278,7 +306,7 @@ def test_aligned_audio_starts_as_if_absent_and_then_reaches_its_own_position():
     assert not torch.allclose(out[:, 6], base[:, 6], atol=1e-4)
 
 
-def test_aligned_audio_kv_cache_and_sliding_step_agree_with_recomputation():
+def test_aligned_audio_kv_cache_and_sliding_step_agree_with_recomputation(monkeypatch):
     glob, seq, mask = condition(length=12)
     slots = torch.randn(2, 20, W, generator=torch.Generator().manual_seed(2))
     prefix = torch.randint(0, K, (2, 3), generator=torch.Generator().manual_seed(4))
@@ -288,5 +316,8 @@ def test_aligned_audio_kv_cache_and_sliding_step_agree_with_recomputation():
     assert torch.equal(outs[0], outs[1])
     tokens = outs[0]
     forced = utt(glob, seq, mask, tokens, z=z, slots=slots)
-    nxt = utt.logits_for_next(glob, seq, mask, tokens[:, :9], z=z, slots=slots)
-    assert torch.allclose(nxt, forced[:, 9], atol=1e-5)
+    # one step of the music window as generation runs it: a condition cache, then one token
+    caches, cond_mask = utt.condition_cache(glob, seq, mask, z)
+    _, drawn = drawn_logits(monkeypatch, lambda: utt.sample_after(caches, cond_mask, 1, prefix=tokens[:, :9],
+                                                                  slots=slots))
+    assert torch.allclose(drawn[:, 0], forced[:, 9], atol=1e-5)

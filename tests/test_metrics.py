@@ -5,7 +5,6 @@ import pytest
 
 from ude_core.motion.beats import beat_align_score, motion_beats, music_beat_align_score, resample_joints
 from ude_research.eval import metrics as M
-from ude_core.errors import UDEError
 from ude_core.motion.skeleton import joints_from_poses
 
 FPS = 20
@@ -61,10 +60,11 @@ def test_canonical_joints_undo_heading_and_position():
     np.testing.assert_allclose(M.canonical_joints(b)[0, 0], 0.0, atol=1e-12)
 
 
-def test_bad_joint_shapes_are_user_errors():
-    with pytest.raises(UDEError):
+def test_bad_joints_are_refused():
+    # joints reach the metrics from our own forward kinematics: a bad array is a bug, not the user's
+    with pytest.raises(ValueError, match=r"\(T, 24, 3\)"):
         M.kinetic_features(np.zeros((10, 22, 3)), FPS)
-    with pytest.raises(UDEError):
+    with pytest.raises(ValueError, match="NaN"):
         M.geometric_features(np.full((10, 24, 3), np.nan), FPS)
 
 

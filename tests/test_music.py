@@ -82,7 +82,7 @@ def test_time_warp_identity_and_stretch():
     slow = W.time_warp(m, [0, d], [0, 2 * d], smooth=False)
     assert slow.num_frames == 2 * (m.num_frames - 1) + 1
     assert np.allclose(slow.trans[::2], m.trans, atol=1e-5)
-    with pytest.raises(UDEError, match="increase"):
+    with pytest.raises(ValueError, match="increase"):
         W.time_warp(m, [0, 1, 0.5], [0, 1, 2])
     fine = np.linspace(0, d, 200)
     anchors_s, anchors_d = [0, 1.0, 2.0, d], [0, 1.3, 2.1, d + 0.4]

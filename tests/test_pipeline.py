@@ -192,6 +192,21 @@ def test_text_encoder_mismatch_is_a_clear_error(model_dir):
         pipe.generate([text()])
 
 
+def test_a_config_at_odds_with_the_front_ends_is_a_clear_error(song):
+    """config.json's text_dim and audio_dim must be what the text encoder and the music
+    features give: the user's bundle is at fault, not our code (MATE's own shape check)."""
+    from ude_core.models.bundle import Bundle, build_modules
+
+    cfg = default_config()
+    cfg.text_dim, cfg.audio_dim = 100, 400
+    pipe = UDEPipeline(Bundle(None, cfg, build_modules(cfg), {}))
+    with pytest.raises(UDEError, match="text_dim 100 but its text encoder minilm-l6-v2 gives 384"):
+        pipe.generate([text()])
+    with pytest.raises(UDEError, match="audio_dim 400 but the music features have 438"):
+        pipe.generate([Segment("audio", path=str(song), start=0, end=4)])
+
+
 def test_missing_model_is_a_clear_error(tmp_path):
-    with pytest.raises(UDEError):
+    with pytest.raises(UDEError, match="model bundle .*nothing does not exist") as e:
         UDEPipeline.load(tmp_path / "nothing")
+    assert "\n" not in str(e.value)

@@ -94,7 +94,7 @@ def test_frames_layout_round_trip():
     f = m.to_frames()
     assert f.shape == (30, 75)
     np.testing.assert_allclose(Motion.from_frames(f, 30).poses, m.poses)
-    with pytest.raises(UDEError):
+    with pytest.raises(ValueError, match="UDE frames"):
         Motion.from_frames(np.zeros((3, 74)))
 
 

@@ -6,7 +6,6 @@ import pytest
 import torch
 
 from ude_core.models.config import VQConfig, default_config, paper_config
-from ude_core.errors import UDEError
 from ude_core.models.vq import VQVAE, codebook_usage
 
 D = 12
@@ -44,9 +43,9 @@ def test_shapes_of_both_presets(make):
 
 def test_length_must_be_a_multiple_of_four():
     vq = tiny_vq()
-    with pytest.raises(UDEError, match="multiple of 4"):
+    with pytest.raises(ValueError, match="multiple of 4"):
         vq.encode(torch.randn(1, 30, D))
-    with pytest.raises(UDEError, match="out of range"):
+    with pytest.raises(ValueError, match="out of range"):
         vq.decode(torch.tensor([[0, 32]]))
 
 

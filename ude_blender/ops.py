@@ -1,7 +1,7 @@
 """Operators: Generate and Cancel, the segment list, the bone mapping and its presets.
 
 Generate gathers and checks a Request on the main thread, then runs the engine in a
-worker thread (worker.Job); a bpy.app.timers callback drains the job's queue, shows its
+worker thread (worker.Task); a bpy.app.timers callback drains the task's queue, shows its
 progress, and applies the result on the main thread. In background mode (the bpy module,
 `blender -b`) timers never fire, so the same operator runs the engine synchronously.
 """
@@ -17,10 +17,10 @@ from bpy.app.handlers import persistent
 from bpy.props import BoolProperty, EnumProperty, StringProperty
 
 from . import apply as ap
-from .pure import engine, mapping as mp
+from .pure import engine, mapping as mp, worker
 from . import prefs, sequencer
 from .pure.engine import Options, Segment, UDEError
-from .pure.worker import Job, one_line, run_sync
+from .pure.worker import Task, one_line, run_sync
 
 POLL_SECONDS = 0.1
 
@@ -132,19 +132,19 @@ def make_work(request: ap.Request):
     return work
 
 
-# --- the running job -------------------------------------------------------------------
+# --- the running task -----------------------------------------------------------------
 
 @dataclass
 class Session:
     """The one generation in flight (module state: Blender has one UI to report to)."""
 
-    job: Job | None = None
+    task: Task | None = None
     request: ap.Request | None = None
-    stopping: Job | None = None  # a cancelled job whose thread has not ended yet
+    stopping: Task | None = None  # a cancelled task whose thread has not ended yet
     closed: bool = False  # the file was closed while generating: say so once it is loaded
 
     def busy(self) -> bool:
-        return self.job is not None
+        return self.task is not None
 
 
 SESSION = Session()
@@ -199,67 +199,80 @@ def summary(result: ap.Result) -> str:
     return text
 
 
+def _end_task() -> ap.Request | None:
+    """The task has ended: the session is free again; returns the request it ran."""
+    request = SESSION.request
+    SESSION.task = SESSION.request = None
+    _status().running = False
+    return request
+
+
+def _on_progress(stage: str, fraction: float) -> None:
+    status = _status()
+    status.stage, status.progress = stage, fraction
+
+
+def _on_done(motions) -> None:
+    request, status = _end_task(), _status()
+    try:
+        with bpy.context.temp_override(**_window_override()):
+            result = finish(request, motions, status)
+            bpy.ops.ed.undo_push(message="UDE Generate")
+        for w in result.warnings:
+            report(w, "WARNING")
+        report(f"generated {result.last - result.first + 1} frames onto {result.object}", "INFO")
+    except UDEError as e:
+        status.error = one_line(e)
+        report(status.error)
+    except Exception as e:  # noqa: BLE001 - never leave Blender with a dead timer and no word
+        traceback.print_exc()
+        status.error = one_line(e)
+        report(status.error)
+
+
+def _on_error(line: str) -> None:
+    _end_task()
+    _status().error = line
+    report(line)
+
+
+def _on_cancelled() -> None:
+    _end_task()
+    _status().info = "cancelled"
+
+
 def _drain():
     """Timer callback: progress and results from the worker, on the main thread."""
-    job = SESSION.job
-    if job is None:
+    if SESSION.task is None:
         return None
-    status = _status()
     try:
-        for msg in job.poll():
-            if msg.kind == "progress":
-                status.stage, status.progress = msg.stage, msg.fraction
-                continue
-            request = SESSION.request
-            SESSION.job = SESSION.request = None
-            status.running = False
-            if msg.kind == "done":
-                try:
-                    with bpy.context.temp_override(**_window_override()):
-                        result = finish(request, msg.result, status)
-                        bpy.ops.ed.undo_push(message="UDE Generate")
-                    for w in result.warnings:
-                        report(w, "WARNING")
-                    report(f"generated {result.last - result.first + 1} frames onto {result.object}", "INFO")
-                except UDEError as e:
-                    status.error = one_line(e)
-                    report(status.error)
-                except Exception as e:  # noqa: BLE001 - never leave Blender with a dead timer and no word
-                    traceback.print_exc()
-                    status.error = one_line(e)
-                    report(status.error)
-            elif msg.kind == "error":
-                status.error = msg.error
-                report(msg.error)
-            elif msg.kind == "cancelled":
-                status.info = "cancelled"
-            _redraw()
-            return None
+        interval = worker.drain(SESSION.task, _on_progress, _on_done, _on_error, _on_cancelled, POLL_SECONDS)
     except Exception as e:  # noqa: BLE001
         traceback.print_exc()
-        SESSION.job = SESSION.request = None
+        SESSION.task = SESSION.request = None
+        status = _status()
         status.running, status.error = False, one_line(e)
         return None
     _redraw()
-    return POLL_SECONDS
+    return interval
 
 
-def start(request: ap.Request, work) -> Job:
+def start(request: ap.Request, work) -> Task:
     status = _status()
     status.running, status.stage, status.progress, status.error, status.info = True, "starting", 0.0, "", ""
     SESSION.request = request
-    SESSION.job = Job(work, "UDE generate").start()
+    SESSION.task = Task(work, "UDE generate").start()
     if not bpy.app.timers.is_registered(_drain):
         bpy.app.timers.register(_drain, first_interval=POLL_SECONDS)
-    return SESSION.job
+    return SESSION.task
 
 
 def cancel() -> bool:
-    job = SESSION.job
-    if job is None:
+    task = SESSION.task
+    if task is None:
         return False
-    job.cancel()
-    SESSION.stopping, SESSION.job, SESSION.request = job, None, None
+    task.cancel()
+    SESSION.stopping, SESSION.task, SESSION.request = task, None, None
     status = _status()
     status.running, status.stage, status.progress, status.info = False, "", 0.0, "cancelled"
     _redraw()

@@ -16,7 +16,8 @@ from dataclasses import dataclass
 import bpy
 from bpy.props import BoolProperty, StringProperty
 
-from .pure.worker import Job
+from .pure import worker
+from .pure.worker import Task
 
 ADDON = __package__
 # (import name, pip requirement): the engine's run-time needs (see pyproject.toml).
@@ -33,6 +34,7 @@ REQUIREMENTS = (
 )
 OPTIONAL = (("smplx", "smplx>=0.1.28"),)
 TORCH_CPU_INDEX = "https://download.pytorch.org/whl/cpu"
+INSTALL_POLL_SECONDS = 0.3  # how often the preferences show pip's progress
 
 
 def user_dir(sub: str = "", create: bool = True) -> str:
@@ -68,7 +70,7 @@ class DepsState:
     checked: bool = False
     missing: tuple[str, ...] = ()
     detail: str = ""
-    job: Job | None = None
+    task: Task | None = None
     stage: str = ""
     fraction: float = 0.0
     message: str = ""
@@ -181,7 +183,7 @@ class UDE_OT_install_deps(bpy.types.Operator):
     bl_description = "pip-install the engine's Python packages into the extension's user folder (downloads ~1 GB)"
 
     def execute(self, context):
-        if STATE.job is not None:
+        if STATE.task is not None:
             self.report({"ERROR"}, "an installation is already running")
             return {"CANCELLED"}
         if not bpy.app.online_access:
@@ -191,29 +193,34 @@ class UDE_OT_install_deps(bpy.types.Operator):
         cmd = pip_command(deps_dir(), cpu_torch=prefs.cpu_torch if prefs else True,
                           extra=[spec for _, spec in OPTIONAL])
         STATE.message, STATE.stage, STATE.fraction = "", "starting", 0.0
-        STATE.job = Job(lambda progress, cancelled: run_install(cmd, progress, cancelled), "UDE pip").start()
-        bpy.app.timers.register(_drain_install, first_interval=0.2)
+        STATE.task = Task(lambda progress, cancelled: run_install(cmd, progress, cancelled), "UDE pip").start()
+        bpy.app.timers.register(_drain_install, first_interval=INSTALL_POLL_SECONDS)
         return {"FINISHED"}
 
 
+def _install_progress(stage: str, fraction: float) -> None:
+    STATE.stage, STATE.fraction = stage, fraction
+
+
+def _install_done(message: str) -> None:
+    STATE.task, STATE.message = None, message
+    add_deps_to_path()
+    STATE.checked = False
+
+
+def _install_ended(message: str) -> None:
+    STATE.task, STATE.message = None, message
+
+
 def _drain_install():
-    job = STATE.job
-    if job is None:
-        return None
-    for msg in job.poll():
-        if msg.kind == "progress":
-            STATE.stage, STATE.fraction = msg.stage, msg.fraction
-        elif msg.kind in ("done", "error", "cancelled"):
-            STATE.job = None
-            STATE.message = msg.result if msg.kind == "done" else (msg.error or "cancelled")
-            if msg.kind == "done":
-                add_deps_to_path()
-                STATE.checked = False
+    """Timer callback: pip's progress and outcome, on the main thread."""
+    interval = worker.drain(STATE.task, _install_progress, _install_done, _install_ended,
+                            lambda: _install_ended("cancelled"), INSTALL_POLL_SECONDS)
     for window in bpy.context.window_manager.windows:
         for area in window.screen.areas:
             if area.type == "PREFERENCES":
                 area.tag_redraw()
-    return 0.3 if STATE.job is not None else None
+    return interval
 
 
 class UDE_OT_free_model(bpy.types.Operator):
@@ -245,7 +252,7 @@ class UDE_AddonPreferences(bpy.types.AddonPreferences):
         col.prop(self, "smpl_model")
         box = layout.box()
         box.label(text="Engine dependencies", icon="SCRIPT")
-        if STATE.job is not None:
+        if STATE.task is not None:
             box.progress(factor=STATE.fraction, type="BAR", text=STATE.stage[:60] or "installing")
         elif STATE.checked:
             if STATE.missing:
@@ -272,8 +279,8 @@ def register():
 
 
 def unregister():
-    if STATE.job is not None:
-        STATE.job.cancel()
-        STATE.job = None
+    if STATE.task is not None:
+        STATE.task.cancel()
+        STATE.task = None
     for cls in reversed(classes):
         bpy.utils.unregister_class(cls)

@@ -85,5 +85,7 @@ def forget_pipelines() -> None:
 
 
 def is_cancelled_error(exc: BaseException) -> bool:
-    """True for the pipeline's Cancelled (and the diffusion sampler's), whatever they subclass."""
-    return type(exc).__name__ in ("Cancelled", "SamplingCancelled")
+    """True for the engine's Cancelled, which the pipeline and the diffusion samplers raise
+    when their cancel hook says stop. The class is the one of the engine found above (the
+    bundled copy inside the extension), so a look-alike of the same name does not count."""
+    return isinstance(exc, errors.Cancelled)

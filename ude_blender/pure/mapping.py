@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from .engine import UDEError, errors
-from .rig_retarget import JOINT_INDEX, JOINTS
+from .rig_retarget import JOINT_INDEX
 
 # At least this many joints, the pelvis among them, before a preset counts as a match.
 MIN_MATCHED = 8
@@ -182,7 +182,3 @@ def detect(bone_names, presets: list[Preset], rig_name: str = "the armature") ->
         raise UDEError(f"{rig_name} has no recognisable humanoid bones (tried {tried}); "
                        "fill in the bone mapping by hand")
     return best
-
-
-def joint_order() -> tuple[str, ...]:
-    return JOINTS

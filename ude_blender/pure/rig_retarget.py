@@ -27,7 +27,7 @@ the parent of each bone, each bone's rotation mode). The recipe:
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -103,9 +103,6 @@ class Rig:
             out.append(p)
             p = self.parents[p]
         return out
-
-    def with_parents(self, parents) -> "Rig":
-        return replace(self, parents=tuple(int(p) for p in parents))
 
 
 @dataclass

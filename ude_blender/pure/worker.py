@@ -1,8 +1,9 @@
 """Run engine work off Blender's main thread; hand results back through a queue. No bpy.
 
 The worker never touches bpy: it only calls the engine and puts messages on its queue.
-The main thread drains the queue (a bpy.app.timers callback in the UI, a plain loop in
-background mode) and does every bpy call itself.
+The main thread drains the queue (`drain`, from a bpy.app.timers callback in the UI) and
+does every bpy call itself; background mode runs the work on the calling thread
+(`run_sync`).
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ from typing import Any, Callable
 from .engine import UDEError, is_cancelled_error
 
 
-class JobCancelled(Exception):
+class TaskCancelled(Exception):
     """Raised inside the worker at the next progress report after Cancel."""
 
 
@@ -42,7 +43,7 @@ def one_line(exc: BaseException) -> str:
     return f"internal error ({type(exc).__name__}: {text})" if text else f"internal error ({type(exc).__name__})"
 
 
-class Job:
+class Task:
     """One piece of work: `work(progress, cancelled)` run in a daemon thread."""
 
     def __init__(self, work: Work, name: str = "UDE"):
@@ -50,9 +51,8 @@ class Job:
         self._cancel = threading.Event()
         self.queue: queue.Queue[Message] = queue.Queue()
         self.thread = threading.Thread(target=self._run, name=name, daemon=True)
-        self.finished = False  # set on the main thread once a final message was drained
 
-    def start(self) -> "Job":
+    def start(self) -> "Task":
         self.thread.start()
         return self
 
@@ -65,19 +65,17 @@ class Job:
 
     def _progress(self, stage: str, fraction: float) -> None:
         if self._cancel.is_set():
-            raise JobCancelled()
+            raise TaskCancelled()
         self.queue.put(Message("progress", stage=str(stage), fraction=min(max(float(fraction), 0.0), 1.0)))
 
     def _run(self) -> None:
         try:
             result = self._work(self._progress, self._cancel.is_set)
             if self._cancel.is_set():
-                raise JobCancelled()
+                raise TaskCancelled()
             self.queue.put(Message("done", result=result))
-        except JobCancelled:
-            self.queue.put(Message("cancelled"))
         except BaseException as e:  # noqa: BLE001 - every failure must reach the UI as a line
-            if is_cancelled_error(e):
+            if isinstance(e, TaskCancelled) or is_cancelled_error(e):
                 self.queue.put(Message("cancelled"))
                 return
             if not isinstance(e, UDEError):
@@ -96,6 +94,32 @@ class Job:
     def wait(self, timeout: float | None = None) -> list[Message]:
         self.thread.join(timeout)
         return self.poll()
+
+
+def drain(task: Task | None, on_progress: Callable[[str, float], None], on_done: Callable[[Any], None],
+          on_error: Callable[[str], None], on_cancelled: Callable[[], None], interval: float) -> float | None:
+    """One tick of a bpy.app.timers callback, on the main thread: take the task's messages
+    until its queue is empty, each progress message to on_progress(stage, fraction); the
+    first final one to on_done(result), on_error(line) or on_cancelled(), and then None,
+    which ends the timer. Still running: `interval`, the seconds to the next tick. No task:
+    None. A callback's exception propagates (the caller decides what the user sees)."""
+    if task is None:
+        return None
+    for msg in task.poll():
+        if msg.kind == "progress":
+            on_progress(msg.stage, msg.fraction)
+        elif msg.kind == "done":
+            on_done(msg.result)
+            return None
+        elif msg.kind == "error":
+            on_error(msg.error)
+            return None
+        elif msg.kind == "cancelled":
+            on_cancelled()
+            return None
+        else:
+            raise ValueError(f"unknown worker message kind {msg.kind!r}")
+    return interval
 
 
 def run_sync(work: Work, progress: Callable[[str, float], None] | None = None,

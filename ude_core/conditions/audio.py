@@ -1,7 +1,8 @@
 """Music condition: the 438-number audio feature at 60 frames per second.
 
-Bailando's recipe, whose shape UDE's audio branch matches (REFERENCE §2): audio at
-30720 Hz with hop 512 gives 60 frames/s, and each frame concatenates
+Bailando's music feature (Siyao et al., CVPR 2022), the 438 numbers UDE's audio branch
+takes per frame: audio at 30720 Hz with hop 512 gives 60 frames/s, and each frame
+concatenates, in this order (index 53 is the beat column)
 
     MFCC 20 | MFCC delta 20 | chroma_cqt 12 (harmonic part) |
     onset strength 1 (percussive part) | beat one-hot 1 | tempogram 384

@@ -104,6 +104,10 @@ class UDEPipeline:
         from ..conditions.text import check_encoder
 
         check_encoder(self.config.text_encoder, self._text_encoder)
+        dim = getattr(self._text_encoder, "dim", 0)
+        if dim and dim != self.config.text_dim:  # a config.json that contradicts itself
+            raise UDEError(f"model config has text_dim {self.config.text_dim} but its text encoder "
+                           f"{self.config.text_encoder} gives {dim} numbers per token")
         return self._text_encoder
 
     def _stat(self, name: str, dim: int):
@@ -180,6 +184,9 @@ class UDEPipeline:
         from ..models.utt import audio_slots
 
         cfg, utt, mate = self.config, self.bundle.utt, self.bundle.mate
+        if raw.shape[1] != cfg.audio_dim:  # a config.json made for other music features
+            raise UDEError(f"model config has audio_dim {cfg.audio_dim} but the music features "
+                           f"have {raw.shape[1]} numbers per frame")
         per, win = cfg.audio_per_token, cfg.window_tokens
         audio = self._normalise_audio(raw)
         n = audio.shape[0] // per

@@ -21,6 +21,7 @@ import re
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import NoReturn
 
 import numpy as np
 
@@ -50,21 +51,23 @@ class BVH:
     source: str = ""  # file name, for messages
 
     def __post_init__(self):
+        # Files are checked line by line as they are parsed; these checks catch our own
+        # code building an inconsistent BVH, so they are not UDEErrors.
         self.offsets = np.asarray(self.offsets, dtype=np.float64).reshape(-1, 3)
         self.motion = np.asarray(self.motion, dtype=np.float64)
         self.channels = [tuple(c) for c in self.channels]
         self.parents = [int(p) for p in self.parents]
         if any(c not in CHANNEL_NAMES for ch in self.channels for c in ch):
-            raise UDEError(f"BVH channels must be among {', '.join(CHANNEL_NAMES)}")
+            raise ValueError(f"BVH channels must be among {', '.join(CHANNEL_NAMES)}")
         if self.motion.ndim != 2:
-            raise UDEError(f"BVH motion must be a (frames, channels) array, got shape {self.motion.shape}")
+            raise ValueError(f"BVH motion must be a (frames, channels) array, got shape {self.motion.shape}")
         n = len(self.names)
         if not (len(self.parents) == len(self.offsets) == len(self.channels) == n):
-            raise UDEError("BVH joints, parents, offsets and channels differ in number")
+            raise ValueError("BVH joints, parents, offsets and channels differ in number")
         if any(not (-1 <= p < j) for j, p in enumerate(self.parents)):
-            raise UDEError("BVH parents must come before their children")
+            raise ValueError("BVH parents must come before their children")
         if self.motion.shape[1] != self.num_channels:
-            raise UDEError(f"BVH motion has {self.motion.shape[1]} columns, channels say {self.num_channels}")
+            raise ValueError(f"BVH motion has {self.motion.shape[1]} columns, channels say {self.num_channels}")
 
     @property
     def num_joints(self) -> int:
@@ -99,14 +102,6 @@ class BVH:
         for j, p in enumerate(self.parents):
             pos[j] = self.offsets[j] + (pos[p] if p >= 0 else 0.0)
         return pos
-
-    def local_transforms(self, frames=None, joints=None):
-        """Local rotations (T, J', 3, 3) and translations (T, J', 3) for `joints` (default all)."""
-        rots, trans = self._locals(frames, range(self.num_joints) if joints is None else joints)
-        t = len(self.motion if frames is None else self.motion[frames])
-        if not rots:
-            return np.zeros((t, 0, 3, 3)), np.zeros((t, 0, 3))
-        return np.stack(rots, 1), np.stack(trans, 1)
 
     def _locals(self, frames, joints):
         motion = self.motion if frames is None else self.motion[frames]
@@ -420,11 +415,12 @@ def _simple_line_count(body: bytes) -> int:
     if body.find(b"\n\n", start, end) >= 0 or body.find(b"\n\r\n", start, end) >= 0:
         return -1
     return body.count(b"\n", start, end) + 1 if end > start else 0
-    raise UDEError(f"{name}:{first}: malformed MOTION data")  # not reached: _diagnose raises
 
 
-def _diagnose(lines, rows, first, name, num_channels, num_frames):
-    """Slow path: find the first bad frame line and say what is wrong with it."""
+def _diagnose(lines, rows, first, name, num_channels, num_frames) -> NoReturn:
+    """Slow path: find the first bad frame line and say what is wrong with it. Called only
+    when the numbers do not fit the header; always raises (its last line is an
+    unconditional raise), so its caller needs no fallback."""
     for f, i in enumerate(rows):
         if f >= num_frames:
             raise UDEError(f"{name}:{first + i}: more frame lines than the {num_frames} declared")

@@ -57,7 +57,7 @@ def build_module(name: str, config: UDEConfig) -> nn.Module:
         "discriminator": lambda: Discriminator(config.utt, config.frame_dim, config.mate.width, config.downsample),
     }
     if name not in builders:
-        raise UDEError(f"unknown bundle module {name!r} (expected one of {', '.join(MODULE_NAMES)})")
+        raise ValueError(f"unknown bundle module {name!r} (expected one of {', '.join(MODULE_NAMES)})")
     return builders[name]()
 
 
@@ -82,7 +82,7 @@ class Bundle:
         if name in self.modules:
             return self.modules[name]
         if name not in MODULE_NAMES:
-            raise UDEError(f"unknown bundle module {name!r}")
+            raise ValueError(f"unknown bundle module {name!r}")
         pickles = [p.name for p in _pickle_files(self.path) if p.stem == name]
         hint = (f"; it has {pickles[0]} but refusing to load pickle, convert it to {name}.safetensors"
                 if pickles else "; train that stage first" if name in self.missing else "")
@@ -127,7 +127,7 @@ def _check_module(name: str, module: nn.Module, config: UDEConfig) -> None:
     have = module.state_dict()
     bad = sorted(set(want) ^ set(have)) or [k for k in want if want[k].shape != have[k].shape]
     if bad:
-        raise UDEError(f"module {name} does not match the config ({len(bad)} mismatched tensors, e.g. {bad[0]})")
+        raise ValueError(f"module {name} does not match the config ({len(bad)} mismatched tensors, e.g. {bad[0]})")
 
 
 def _tensor(value) -> torch.Tensor:
@@ -147,7 +147,7 @@ def save_bundle(path, config: UDEConfig, modules: dict[str, nn.Module], stats: d
     path = Path(path)
     for name, module in modules.items():
         if name not in MODULE_NAMES:
-            raise UDEError(f"unknown bundle module {name!r} (expected one of {', '.join(MODULE_NAMES)})")
+            raise ValueError(f"unknown bundle module {name!r} (expected one of {', '.join(MODULE_NAMES)})")
         _check_module(name, module, config)
     if not path.parent.is_dir():
         raise UDEError(f"{path}: folder {path.parent} does not exist")
@@ -258,7 +258,7 @@ def load_bundle(path, only=None, device="cpu") -> Bundle:
         file = path / f"{name}.safetensors"
         if not file.is_file():
             if name not in MODULE_NAMES:
-                raise UDEError(f"unknown bundle module {name!r}")
+                raise ValueError(f"unknown bundle module {name!r}")
             missing.append(name)
             continue
         module = build_module(name, config)

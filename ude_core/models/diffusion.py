@@ -26,12 +26,11 @@ from typing import Callable
 
 import torch
 
-from ..errors import Cancelled, UDEError
+from ..errors import Cancelled
 
 ModelFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 Known = tuple[torch.Tensor, torch.Tensor]  # (clean values (B, T, D), bool mask broadcasting to them)
 PREDICTIONS = ("epsilon", "sample", "v")
-SamplingCancelled = Cancelled  # raised when the caller's cancel() returns True
 
 
 def _masked_mean(err: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
@@ -45,9 +44,9 @@ class GaussianDiffusion:
     def __init__(self, num_steps: int = 1000, schedule: str = "linear", beta_start: float = 1e-4,
                  beta_end: float = 0.02, prediction: str = "epsilon"):
         if num_steps < 1:
-            raise UDEError(f"diffusion needs at least one step, got {num_steps}")
+            raise ValueError(f"diffusion needs at least one step, got {num_steps}")
         if prediction not in PREDICTIONS:
-            raise UDEError(f"unknown diffusion prediction {prediction!r} (epsilon, sample or v)")
+            raise ValueError(f"unknown diffusion prediction {prediction!r} (epsilon, sample or v)")
         if schedule == "linear":
             betas = torch.linspace(beta_start, beta_end, num_steps, dtype=torch.float64)
         elif schedule == "cosine":  # Nichol & Dhariwal 2021
@@ -56,7 +55,7 @@ class GaussianDiffusion:
             f = torch.cos((u + s) / (1 + s) * math.pi / 2) ** 2
             betas = (1 - f[1:] / f[:-1]).clamp(max=0.999)
         else:
-            raise UDEError(f"unknown diffusion schedule {schedule!r} (linear or cosine)")
+            raise ValueError(f"unknown diffusion schedule {schedule!r} (linear or cosine)")
         self.num_steps, self.prediction = num_steps, prediction
         self.betas = betas
         self.alphas = 1.0 - betas
@@ -137,7 +136,7 @@ class GaussianDiffusion:
         total = self.num_steps
         for i, step in enumerate(reversed(range(total))):
             if cancel is not None and cancel():
-                raise SamplingCancelled("generation cancelled")
+                raise Cancelled("generation cancelled")
             t = torch.full((x.shape[0],), step, dtype=torch.long, device=x.device)
             eps, _ = self._predict(model_fn, x, t, known)
             beta, ab = float(self.betas[step]), float(self.alpha_bar[step])
@@ -152,7 +151,7 @@ class GaussianDiffusion:
     def ddim_timesteps(self, steps: int) -> list[int]:
         """`steps` evenly spaced step indices from 0 to num_steps - 1, ascending."""
         if not 1 <= steps <= self.num_steps:
-            raise UDEError(f"DDIM steps must be in 1..{self.num_steps}, got {steps}")
+            raise ValueError(f"DDIM steps must be in 1..{self.num_steps}, got {steps}")
         if steps == 1:
             return [self.num_steps - 1]
         return sorted({round(i * (self.num_steps - 1) / (steps - 1)) for i in range(steps)})
@@ -166,7 +165,7 @@ class GaussianDiffusion:
         ts = self.ddim_timesteps(steps)[::-1]
         for i, step in enumerate(ts):
             if cancel is not None and cancel():
-                raise SamplingCancelled("generation cancelled")
+                raise Cancelled("generation cancelled")
             t = torch.full((x.shape[0],), step, dtype=torch.long, device=x.device)
             eps, x0 = self._predict(model_fn, x, t, known)
             ab = float(self.alpha_bar[step])
@@ -185,4 +184,4 @@ class GaussianDiffusion:
             return self.ddpm_sample(model_fn, shape, **kw)
         if sampler == "ddim":
             return self.ddim_sample(model_fn, shape, steps or self.num_steps, **kw)
-        raise UDEError(f"unknown sampler {sampler!r} (ddpm or ddim)")
+        raise ValueError(f"unknown sampler {sampler!r} (ddpm or ddim)")

@@ -17,7 +17,6 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from .config import UTTConfig
-from ..errors import UDEError
 
 
 class Discriminator(nn.Module):
@@ -41,7 +40,7 @@ class Discriminator(nn.Module):
     def forward(self, motion: torch.Tensor, glob: torch.Tensor) -> torch.Tensor:
         """motion (B, T, frame_dim), glob (B, cond_dim) -> patch scores (B, T/4), logits."""
         if motion.dim() != 3 or motion.shape[-1] != self.frame_dim or motion.shape[1] % self.downsample:
-            raise UDEError(f"discriminator expects motion (B, 4k, {self.frame_dim}), got {tuple(motion.shape)}")
+            raise ValueError(f"discriminator expects motion (B, 4k, {self.frame_dim}), got {tuple(motion.shape)}")
         h = self.convs(motion.transpose(1, 2)).transpose(1, 2) + self.glob_proj(glob)[:, None]
         return self.score(self.ln(self.transformer(h))).squeeze(-1)
 

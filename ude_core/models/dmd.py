@@ -29,7 +29,6 @@ import torch
 import torch.nn as nn
 
 from .config import DMDConfig
-from ..errors import UDEError
 from ..motion.features import channel_weights
 
 
@@ -73,9 +72,9 @@ class DMD(nn.Module):
     def condition(self, tokens: torch.Tensor) -> Condition:
         """Token sequence (B, N) -> its Condition."""
         if tokens.dim() != 2 or tokens.shape[1] == 0:
-            raise UDEError(f"DMD expects tokens (B, N>0), got {tuple(tokens.shape)}")
+            raise ValueError(f"DMD expects tokens (B, N>0), got {tuple(tokens.shape)}")
         if int(tokens.min()) < 0 or int(tokens.max()) >= self.codebook_size:
-            raise UDEError(f"motion token out of range 0..{self.codebook_size - 1}")
+            raise ValueError(f"motion token out of range 0..{self.codebook_size - 1}")
         pos = torch.arange(tokens.shape[1], device=tokens.device)
         h = self.token_ln(self.token_encoder(self.tok_emb(tokens) + sinusoid(pos, self.cfg.width)))
         if not self.cfg.frame_condition:
@@ -87,14 +86,14 @@ class DMD(nn.Module):
     def denoise(self, x_t: torch.Tensor, t: torch.Tensor, cond: Condition) -> torch.Tensor:
         """Noisy frames (B, T, D), steps (B,), condition of batch B or 1 -> eps or x0 (B, T, D)."""
         if x_t.dim() != 3 or x_t.shape[-1] != self.frame_dim:
-            raise UDEError(f"DMD expects frames (B, T, {self.frame_dim}), got {tuple(x_t.shape)}")
+            raise ValueError(f"DMD expects frames (B, T, {self.frame_dim}), got {tuple(x_t.shape)}")
         b, length, _ = x_t.shape
         head = (self.time_mlp(sinusoid(t, self.cfg.width)) + cond.pooled.expand(b, -1))[:, None]
         pos = torch.arange(length, device=x_t.device)
         frames = self.frame_in(x_t) + sinusoid(pos, self.cfg.width)
         if cond.per_frame is not None:
             if cond.per_frame.shape[1] != length:
-                raise UDEError(f"DMD: {cond.per_frame.shape[1] // self.frames_per_token} tokens cover "
+                raise ValueError(f"DMD: {cond.per_frame.shape[1] // self.frames_per_token} tokens cover "
                                f"{cond.per_frame.shape[1]} frames, not {length}")
             frames = frames + cond.per_frame.expand(b, -1, -1)
         h = self.decoder(torch.cat([head, frames], dim=1))

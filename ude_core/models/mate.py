@@ -13,7 +13,6 @@ import torch
 import torch.nn as nn
 
 from .config import MATEConfig
-from ..errors import UDEError
 
 MODALITIES = ("text", "audio")
 
@@ -40,14 +39,14 @@ class MATE(nn.Module):
         """features (B, L, dim), mask (B, L) True where valid (None: all valid).
         Returns (global (B, d), sequence (B, L, d), mask (B, L))."""
         if modality not in MODALITIES:
-            raise UDEError(f"unknown modality {modality!r} (expected text or audio)")
+            raise ValueError(f"unknown modality {modality!r} (expected text or audio)")
         proj = self.proj[modality]
         if features.dim() != 3 or features.shape[-1] != proj.in_features:
-            raise UDEError(f"MATE {modality} expects features (B, L, {proj.in_features}), "
+            raise ValueError(f"MATE {modality} expects features (B, L, {proj.in_features}), "
                            f"got {tuple(features.shape)}")
         b, length, _ = features.shape
         if 1 + length > self.cfg.max_len:
-            raise UDEError(f"{modality} input of {length} steps exceeds MATE's {self.cfg.max_len - 1}")
+            raise ValueError(f"{modality} input of {length} steps exceeds MATE's {self.cfg.max_len - 1}")
         if mask is None:
             mask = torch.ones(b, length, dtype=torch.bool, device=features.device)
         mask = mask.to(device=features.device, dtype=torch.bool)

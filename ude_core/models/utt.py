@@ -31,7 +31,6 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from .config import UTTConfig
-from ..errors import UDEError
 
 
 class CausalSelfAttention(nn.Module):
@@ -171,7 +170,7 @@ class UTT(nn.Module):
         """-> (condition embeddings (B, 1+L, d), valid mask (B, 1+L))."""
         b, length = seq.shape[0], seq.shape[1]
         if 1 + length > self.cfg.max_cond_len:
-            raise UDEError(f"condition of {length} steps exceeds the UTT's {self.cfg.max_cond_len - 1}")
+            raise ValueError(f"condition of {length} steps exceeds the UTT's {self.cfg.max_cond_len - 1}")
         if seq_mask is None:
             seq_mask = torch.ones(b, length, dtype=torch.bool, device=seq.device)
         g = self.glob_proj(glob) + self.noise_proj(z.to(glob))
@@ -183,7 +182,7 @@ class UTT(nn.Module):
         """Embeddings of motion positions offset..offset+n; slots (B, S, cond_dim) or None."""
         n = ids.shape[1]
         if offset + n > self.cfg.block_size:
-            raise UDEError(f"motion of {offset + n} tokens exceeds the UTT block size {self.cfg.block_size}")
+            raise ValueError(f"motion of {offset + n} tokens exceeds the UTT block size {self.cfg.block_size}")
         h = self.tok_emb(ids) + self.motion_pos[offset: offset + n]
         if slots is not None and self.slot_proj is not None:
             s = self.slot_proj(slots[:, offset: offset + n])
@@ -192,9 +191,9 @@ class UTT(nn.Module):
 
     def _check_tokens(self, tokens, what="tokens"):
         if tokens.dim() != 2:
-            raise UDEError(f"{what} must be (B, N), got {tuple(tokens.shape)}")
+            raise ValueError(f"{what} must be (B, N), got {tuple(tokens.shape)}")
         if tokens.numel() and (int(tokens.min()) < 0 or int(tokens.max()) >= self.codebook_size):
-            raise UDEError(f"{what} out of range 0..{self.codebook_size - 1}")
+            raise ValueError(f"{what} out of range 0..{self.codebook_size - 1}")
 
     def _start(self, b, device):
         return torch.full((b, 1), self.start_id, dtype=torch.long, device=device)
@@ -227,21 +226,11 @@ class UTT(nn.Module):
         of a music condition (None for text)."""
         self._check_tokens(tokens)
         if tokens.shape[1] == 0:
-            raise UDEError("teacher forcing needs at least one target token")
+            raise ValueError("teacher forcing needs at least one target token")
         cond, cond_mask = self.condition(glob, seq, seq_mask, self._default_z(glob, z))
         ids = torch.cat([self._start(tokens.shape[0], tokens.device), tokens[:, :-1]], dim=1)
         h, _ = self._hidden(cond, cond_mask, ids, slots)
         return self.head(h)
-
-    def logits_for_next(self, glob, seq, seq_mask, tokens, z=None, slots=None):
-        """Logits (B, K) of the token after `tokens` (B, n), n >= 0, with a fresh condition.
-        For the audio sliding window: each step has its own audio window and passes the
-        most recent tokens that fall inside it (at most block_size - 1)."""
-        self._check_tokens(tokens)
-        cond, cond_mask = self.condition(glob, seq, seq_mask, self._default_z(glob, z))
-        ids = torch.cat([self._start(tokens.shape[0], glob.device), tokens.to(glob.device)], dim=1)
-        h, _ = self._hidden(cond, cond_mask, ids, slots)
-        return self.head(h[:, -1])
 
     def condition_cache(self, glob, seq, seq_mask, z):
         """(per-block (k, v) of the condition, its mask (B, 1+L)). The condition never
@@ -262,10 +251,10 @@ class UTT(nn.Module):
         prefix = prefix.to(device=device, dtype=torch.long)
         self._check_tokens(prefix, "prefix")
         if prefix.shape[0] != b:
-            raise UDEError(f"prefix batch {prefix.shape[0]} does not match condition batch {b}")
+            raise ValueError(f"prefix batch {prefix.shape[0]} does not match condition batch {b}")
         total = prefix.shape[1] + num_tokens
         if num_tokens < 0 or total > self.cfg.block_size:
-            raise UDEError(f"cannot sample {num_tokens} tokens after {prefix.shape[1]}: "
+            raise ValueError(f"cannot sample {num_tokens} tokens after {prefix.shape[1]}: "
                            f"the UTT holds at most {self.cfg.block_size}")
         return prefix
 
@@ -318,7 +307,7 @@ class UTT(nn.Module):
         """What `sample` draws for the same condition, prefix and generator, from the
         condition's `condition_cache` instead of the condition itself."""
         if self.training:
-            raise UDEError("sample_after needs the UTT in eval mode")
+            raise RuntimeError("sample_after needs the UTT in eval mode")
         b, device = cond_mask.shape[0], cond_mask.device
         prefix = self._check_prefix(prefix, b, device, num_tokens)
         if num_tokens == 0:

@@ -23,7 +23,6 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from .config import VQConfig
-from ..errors import UDEError
 from ..motion.features import channel_weights
 
 
@@ -159,7 +158,7 @@ class VQVAE(nn.Module):
     def __init__(self, cfg: VQConfig, frame_dim: int, downsample: int = 4):
         super().__init__()
         if downsample < 1 or downsample & (downsample - 1):
-            raise UDEError(f"VQ downsample must be a power of two, got {downsample}")
+            raise ValueError(f"VQ downsample must be a power of two, got {downsample}")
         self.cfg, self.frame_dim, self.downsample = cfg, frame_dim, downsample
         steps = int(math.log2(downsample))
         self.encoder = Encoder(cfg, frame_dim, steps)
@@ -178,9 +177,9 @@ class VQVAE(nn.Module):
 
     def _check(self, x):
         if x.dim() != 3 or x.shape[-1] != self.frame_dim:
-            raise UDEError(f"VQ expects motion (B, T, {self.frame_dim}), got {tuple(x.shape)}")
+            raise ValueError(f"VQ expects motion (B, T, {self.frame_dim}), got {tuple(x.shape)}")
         if x.shape[1] == 0 or x.shape[1] % self.downsample:
-            raise UDEError(f"motion length {x.shape[1]} is not a positive multiple of {self.downsample} frames")
+            raise ValueError(f"motion length {x.shape[1]} is not a positive multiple of {self.downsample} frames")
 
     def embed(self, x):
         """Continuous encoder output e (B, T/4, code_dim)."""
@@ -194,9 +193,9 @@ class VQVAE(nn.Module):
     def decode(self, idx):
         """Code indices (B, N) -> motion (B, 4N, D)."""
         if idx.dim() != 2 or idx.shape[1] == 0:
-            raise UDEError(f"VQ decode expects token indices (B, N>0), got {tuple(idx.shape)}")
+            raise ValueError(f"VQ decode expects token indices (B, N>0), got {tuple(idx.shape)}")
         if int(idx.min()) < 0 or int(idx.max()) >= self.codebook_size:
-            raise UDEError(f"motion token out of range 0..{self.codebook_size - 1}")
+            raise ValueError(f"motion token out of range 0..{self.codebook_size - 1}")
         return self.decoder(F.embedding(idx, self.quantizer.codebook))
 
     def decode_soft(self, probs):

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..errors import UDEError
 from .motion import Motion
 
 BAS_SIGMA = 3.0  # frames, at the rate the score is computed at
@@ -26,11 +25,11 @@ BAS_FPS = 60  # the music features' rate; the AIST++/Bailando score is defined a
 def check_joints(joints) -> np.ndarray:
     j = np.asarray(joints, dtype=np.float64)
     if j.ndim != 3 or j.shape[1:] != (24, 3):
-        raise UDEError(f"joint positions must have shape (T, 24, 3), got {j.shape}")
+        raise ValueError(f"joint positions must have shape (T, 24, 3), got {j.shape}")
     if len(j) < 1:
-        raise UDEError("motion has no frames")
+        raise ValueError("motion has no frames")
     if not np.isfinite(j).all():
-        raise UDEError("joint positions contain NaN or infinite values")
+        raise ValueError("joint positions contain NaN or infinite values")
     return j
 
 

@@ -14,7 +14,6 @@ from __future__ import annotations
 import numpy as np
 
 from . import rotations as rot
-from ..errors import UDEError
 from .motion import Motion
 
 FRAME_DIMS = {"ude75": 75, "rot6d": 147}
@@ -45,7 +44,7 @@ def encode(motion: Motion, frame_repr: str) -> np.ndarray:
     if frame_repr == "ude75":
         return motion.to_frames().astype(np.float32)
     if frame_repr != "rot6d":
-        raise UDEError(f"unknown frame layout {frame_repr!r} (known: {', '.join(FRAME_DIMS)})")
+        raise ValueError(f"unknown frame layout {frame_repr!r} (known: {', '.join(FRAME_DIMS)})")
     mats = rot.axis_angle_to_matrix(motion.poses.astype(np.float64))
     trans = motion.trans.astype(np.float64)
     vel = np.zeros_like(trans)
@@ -60,7 +59,7 @@ def decode(features: np.ndarray, frame_repr: str, fps: float = 20.0) -> Motion:
     """(T, D) features -> Motion; the first frame's pelvis starts over the origin."""
     features = np.asarray(features, dtype=np.float64)
     if features.ndim != 2 or features.shape[1] != FRAME_DIMS.get(frame_repr, -1):
-        raise UDEError(f"features of shape {features.shape} do not match layout {frame_repr!r}")
+        raise ValueError(f"features of shape {features.shape} do not match layout {frame_repr!r}")
     if frame_repr == "ude75":
         return Motion.from_frames(features, fps)
     mats = rot.sixd_to_matrix(features[:, 3:].reshape(-1, 24, 6))

@@ -69,7 +69,7 @@ class Motion:
     def from_frames(cls, frames: np.ndarray, fps: float = 20.0, **kw) -> "Motion":
         frames = np.asarray(frames)
         if frames.ndim != 2 or frames.shape[1] != FRAME_DIM:
-            raise UDEError(f"UDE frames must have shape (T, {FRAME_DIM}), got {frames.shape}")
+            raise ValueError(f"UDE frames must have shape (T, {FRAME_DIM}), got {frames.shape}")
         return cls(fps, frames[:, :3], frames[:, 3:].reshape(-1, NUM_JOINTS, 3), **kw)
 
     # --- edits; each returns a new Motion ---------------------------------------------

@@ -154,10 +154,6 @@ def _cross(xp, a, b):
     ])
 
 
-def axis_angle_to_6d(aa):
-    return matrix_to_6d(axis_angle_to_matrix(aa))
-
-
 def sixd_to_axis_angle(d6):
     return matrix_to_axis_angle(sixd_to_matrix(d6))
 

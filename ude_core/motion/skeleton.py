@@ -21,8 +21,9 @@ JOINT_NAMES = (
 PARENTS = (-1, 0, 0, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 9, 9, 12, 13, 14, 16, 17, 18, 19, 20, 21)
 NUM_JOINTS = 24
 
-# Offsets of each joint from its parent (REFERENCE §4). Joint 0's entry is the
-# pelvis height above the floor in the rest pose: the lowest foot joint touches y=0.
+# A commonly used mean SMPL rest skeleton (no one person's body): each joint's offset
+# from its parent in metres, Y up, +Z forward, +X to the body's left. Joint 0's entry is
+# the pelvis height above the floor in the rest pose: the lowest foot joint touches y=0.
 _MEAN_OFFSETS = (
     (0.0, 0.0, 0.0),
     (0.0586, -0.0823, -0.0177), (-0.0603, -0.0905, -0.0135), (0.0044, 0.1244, -0.0384),

@@ -3,7 +3,7 @@
 The trained UTT writes plausible dance and steps from music but keeps its own pace (about
 `UDEConfig.beat_sync_bpm` kinematic beats per minute) whatever the tempo, and its
 beats fall where they fall. Beat sync does in the pipeline what the data build does to
-make the training pairs (music.pair_with_music):
+make the training pairs (ude_research.data.music_pairs.pair_with_music):
 
 1. `plan`: from the beats tracked in the music's features (column 53), choose how many
    music beats one motion beat spans (1, or 2 for fast music, 0.5 for very slow) so

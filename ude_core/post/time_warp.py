@@ -10,7 +10,6 @@ from dataclasses import replace
 
 import numpy as np
 
-from ..errors import UDEError
 from ..motion.motion import Motion
 
 
@@ -57,9 +56,9 @@ def time_warp(motion: Motion, src_times, dst_times, fps: float | None = None,
     src = np.asarray(src_times, dtype=np.float64)
     dst = np.asarray(dst_times, dtype=np.float64)
     if src.shape != dst.shape or src.ndim != 1 or len(src) < 2:
-        raise UDEError("time warp needs at least two matching anchor times")
+        raise ValueError("time warp needs at least two matching anchor times")
     if np.any(np.diff(src) <= 0) or np.any(np.diff(dst) <= 0):
-        raise UDEError("time warp anchors must increase strictly")
+        raise ValueError("time warp anchors must increase strictly")
     fps = motion.fps if fps is None else float(fps)
     n = int(np.floor((dst[-1] - dst[0]) * fps + 1e-6)) + 1
     tau = dst[0] + np.arange(n) / fps

@@ -1,6 +1,6 @@
 """Planted feet, before and after the clean-up: the README's "Feet" table.
 
-    python -m ude_research.eval.feet_check --data /work/data/ude-v3 [--model DIR] [--clips 40] [--json OUT]
+    python -m ude_research.eval.feet_check --data DATASET [--model DIR] [--clips 40] [--json OUT]
 
 Three kinds of motion, each measured raw and after `ude_core.post.cleanup.clean_motion`, both on
 the contacts the clean-up found (so the two columns count the same frames):

@@ -1,4 +1,6 @@
-"""Motion metrics (REFERENCE §3), pure numpy on world joint positions (T, 24, 3), metres, Y up.
+"""Motion metrics, pure numpy on world joint positions (T, 24, 3), metres, Y up: the
+AIST++ (Li et al., FACT, ICCV 2021) and Bailando (Siyao et al., CVPR 2022) definitions for
+the dance metrics, the UDE paper's protocol for text retrieval.
 
 - `kinetic_features` (72): per joint, horizontal kinetic energy (mean |v_xz|^2), vertical
   kinetic energy (mean v_y^2) and energy expenditure (mean |a|), in m^2/s^2 and m/s^2 at

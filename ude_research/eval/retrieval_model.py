@@ -2,7 +2,8 @@
 
 A small motion encoder and a projection of frozen MiniLM sentence embeddings are
 trained with InfoNCE on the *train split only*, so that a motion lands near its own
-description; `ude eval` then ranks each motion's text among 61 (REFERENCE §3).
+description; `ude eval` then ranks each motion's own text among itself and 60 random
+test texts (the paper's 61-text protocol, reported as Top-1 and Top-5).
 
 - Motion input, per frame (at 20 fps, after `metrics.canonical_joints`): the 24 joints
   relative to the pelvis on the floor plane (72, height kept) and the joint velocities in

@@ -6,7 +6,6 @@ import math
 from dataclasses import dataclass
 
 STAGES = ("vq", "utt", "dmd")
-STAGE_MODULES = {"vq": ("vq",), "utt": ("mate", "utt", "discriminator"), "dmd": ("dmd",)}
 STAGE_LR = {"vq": 2e-4, "utt": 2e-4, "dmd": 1e-4}
 VQ_WINDOW = 64
 EXIT_STOPPED = 75  # EX_TEMPFAIL: stopped early with a checkpoint; run again to resume
