@@ -16,6 +16,7 @@ import test_blender_support as tb
 bpy = pytest.importorskip("bpy")
 
 from ude_blender import batch, keys
+from ude_core.io.bvh import read_bvh
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -55,6 +56,31 @@ def test_text_then_audio_to_blend_reopens_with_animation_and_music(fake, song, t
     assert "wave.blend" in capsys.readouterr().out
 
 
+def _bone_heads(arm, scene, frames) -> np.ndarray:
+    """(frames, bones, 3): each pose bone's head in world space, bones in name order."""
+    bones = sorted(arm.pose.bones, key=lambda b: b.name)
+    out = []
+    for f in frames:
+        scene.frame_set(int(f))
+        mw = np.array(arm.matrix_world)
+        out.append([(mw @ np.r_[np.array(b.head), 1.0])[:3] for b in bones])
+    return np.array(out)
+
+
+def _import_back(path: Path, fps: int):
+    """Import an exported file into an empty scene; its one armature, its action, the scene."""
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    scene = bpy.context.scene
+    scene.render.fps = fps  # glTF keeps seconds: frames come back at the scene's rate
+    if path.suffix == ".fbx":
+        bpy.ops.import_scene.fbx(filepath=str(path), anim_offset=0.0)  # (by default it shifts keys by +1)
+    else:
+        bpy.ops.import_scene.gltf(filepath=str(path))
+    (arm,) = [o for o in bpy.data.objects if o.type == "ARMATURE"]
+    assert arm.animation_data is not None and arm.animation_data.action is not None, f"{path.name}: no animation"
+    return arm, arm.animation_data.action, scene
+
+
 def test_exports_through_blenders_exporters(fake, song, tmp_path):
     outs = [tmp_path / n for n in ("m.fbx", "m.glb", "m.bvh")]
     args = ["--text", "a person jumps", "--seconds", "0.4", "--audio", song, "--end", "0.4", "--fps", "20"]
@@ -65,8 +91,30 @@ def test_exports_through_blenders_exporters(fake, song, tmp_path):
         assert o.stat().st_size > 1000, o
     assert outs[0].read_bytes()[:18] == b"Kaydara FBX Binary"
     assert outs[1].read_bytes()[:4] == b"glTF"
-    assert outs[2].read_text().startswith("HIERARCHY") and "Frames: 16" in outs[2].read_text()
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".ude-")]  # no temporary leftovers
+    # 0.4 s of text + 0.4 s of audio at 20 fps: frames 1-16; the stand-in walks 0.02 m a frame.
+    scene = bpy.context.scene
+    assert (scene.frame_start, scene.frame_end) == (1, 16)
+    frames = range(1, 17)
+    want = _bone_heads(bpy.data.objects["SMPL"], scene, frames)
+    assert np.ptp(want, axis=0).max() > 0.25  # the motion the exports must carry
+    for path, tol in ((outs[0], 0.01), (outs[1], 1e-3)):
+        arm, action, scene = _import_back(path, 20)
+        assert len(arm.data.bones) == 24 and "Pelvis" in arm.data.bones, path.name
+        assert tuple(action.frame_range) == pytest.approx((1, 16)), f"{path.name}: frames {tuple(action.frame_range)}"
+        curves = {(f.data_path, f.array_index): f for f in keys.action_fcurves(action)}
+        pelvis = [curves[('pose.bones["Pelvis"].location', i)] for i in range(3)]
+        assert max(np.ptp([k.co[1] for k in c.keyframe_points]) for c in pelvis) > 0.25, f"{path.name}: hips stay"
+        knee = [curves[('pose.bones["L_Knee"].rotation_quaternion', i)] for i in range(4)]
+        assert max(np.ptp([k.co[1] for k in c.keyframe_points]) for c in knee) > 0.05, f"{path.name}: knee stays"
+        got = _bone_heads(arm, scene, frames)
+        assert got.shape == want.shape
+        err = np.abs(got - want).max()
+        assert err < tol, f"{path.name}: bones {err:.4f} m from the exported motion"
+    bvh = read_bvh(outs[2])  # Blender's own BVH exporter, read by ours
+    assert bvh.num_frames == 16 and bvh.frame_time == pytest.approx(0.05) and bvh.num_joints == 24
+    pos, _ = bvh.fk()
+    assert np.ptp(pos[:, bvh.names.index("Pelvis")], axis=0).max() > 0.25
 
 
 def test_rig_from_a_blend_file(fake, tmp_path):
@@ -169,8 +217,7 @@ def test_real_engine_end_to_end_with_a_preview_render(tmp_path, song):
     model = tmp_path / "model"
     r = subprocess.run([sys.executable, "-m", "ude_core.cli", "init", str(model)], capture_output=True,
                        text=True, timeout=300, env=env)
-    if r.returncode != 0:
-        pytest.skip(f"the engine cannot make a model bundle yet: {r.stderr.strip()[-300:]}")
+    assert r.returncode == 0, f"ude init failed: {r.stderr.strip()[-300:]}"
     out, movie = tmp_path / "real.blend", tmp_path / "real.mp4"
     r = subprocess.run([sys.executable, "-m", "ude_blender.batch", "--text", "a person waves", "--seconds", "1",
                         "--audio", song, "--start", "2", "--end", "2.8", "--model", str(model), "--fps", "20",

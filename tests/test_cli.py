@@ -8,7 +8,9 @@ import numpy as np
 import pytest
 
 from ude_core.cli import main
+from ude_core.io.bvh import read_bvh
 from ude_core.motion.motion import Motion
+from ude_core.motion.skeleton import JOINT_NAMES
 
 
 def run(capsys, *args):
@@ -43,6 +45,23 @@ def test_generate_text_writes_npz_and_bvh(model, tmp_path, capsys):
     assert code == 0, err
     a, b = Motion.load(tmp_path / "j-1.npz"), Motion.load(tmp_path / "j-2.npz")
     assert a.num_frames == 40 and not np.array_equal(a.tokens, b.tokens)
+    # The same job to .bvh: each file holds its sample, the SMPL skeleton with the same motion.
+    code, out, err = run(capsys, "generate", "--model", model, "--text", "a person jumps", "--seconds", 2,
+                         "--out", tmp_path / "j.bvh", "--samples", 2)
+    assert code == 0, err
+    assert "j-1.bvh: 40 frames at 20 fps" in out and "j-2.bvh: 40 frames at 20 fps" in out
+    read = {}
+    for i, npz in ((1, a), (2, b)):
+        bvh = read_bvh(tmp_path / f"j-{i}.bvh")
+        assert bvh.num_frames == 40 and bvh.frame_time == pytest.approx(0.05) and bvh.num_joints == 24
+        assert sorted(bvh.names) == sorted(JOINT_NAMES) and bvh.parents[bvh.names.index("Pelvis")] < 0
+        assert sum(len(c) for c in bvh.channels) == 3 + 24 * 3  # root position, three rotations per joint
+        pos, _ = bvh.fk()  # metres, Y up, as the npz
+        read[i] = pos = pos[:, [bvh.names.index(n) for n in JOINT_NAMES]]
+        assert np.abs(pos - npz.joints()).max() < 1e-4, f"j-{i}.bvh is not j-{i}.npz's motion"
+        assert np.abs(pos[:, 0] - npz.trans).max() < 1e-4  # the root trajectory
+        assert np.ptp(pos[:, 0], axis=0).max() > 0.05  # (and there is one)
+    assert np.abs(read[2] - a.joints()).max() > 1e-2  # two samples, two motions
 
 
 def test_generate_job_file(model, tmp_path, capsys):

@@ -3,7 +3,6 @@
 import argparse
 import json
 import re
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -321,18 +320,31 @@ def test_cli_parser_and_errors(tmp_path):
         a.func(a)
 
 
-SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
-
-
-@pytest.mark.skipif(not (SHARED / "cmu-mocap-subset.tar.xz").is_file(),
-                    reason="shared/data/cmu-mocap-subset.tar.xz is not here (integration test)")
-def test_real_cmu_archive_builds(tmp_path):
+def test_real_cmu_archive_builds(tmp_path, shared_data):
     # Only the small CMU archive: extraction plus a handful of clips, no music.
     import shutil
 
+    (archive,) = shared_data("cmu-mocap-subset.tar.xz")
     src = tmp_path / "src"
     src.mkdir()
-    shutil.copy(SHARED / "cmu-mocap-subset.tar.xz", src)
+    shutil.copy(archive, src)
     report = D.build_dataset(D.BuildConfig(src, tmp_path / "out", tmp_path / "scratch", limit=6, seed=1,
                                            workers=1, music=False), lambda m: None)
-    assert sum(d["original"] for d in report["clips"]["cmu"].values()) + len(report["failures"]) >= 5
+    # Six real clips (three of each CMU conversion), every one converted, each with its mirror.
+    assert report["failures"] == [] and report["skipped_files"] == [], report["failures"]
+    assert report["files"]["cmu_przestr"] + report["files"]["cmu_iclone"] == 6
+    counts = report["clips"]["cmu"]
+    assert sum(d["original"] for d in counts.values()) == 6 and sum(d["mirror"] for d in counts.values()) == 6
+    from ude_core.motion.features import decode
+    from ude_research.data.dataset import MotionDataset
+
+    ds = MotionDataset.load(tmp_path / "out")
+    assert len(ds.clips) == 12 and sum(c.length for c in ds.clips) == sum(d["frames"] for d in counts.values())
+    names = {c.name: c for c in ds.clips}
+    for c in ds.clips:
+        x = ds.clip_features(c)
+        assert c.texts and all(t.strip() for t in c.texts) and len(x) == c.length > 20 and np.isfinite(x).all()
+        assert names[c.tags["original"]].length == c.length
+        j = decode(x, "rot6d").joints()  # a person (one bends over): mostly head up, feet near the floor
+        assert (j[:, 15, 1] > j[:, 0, 1] + 0.3).mean() > 0.6 and j[:, 0, 1].max() > 0.8, c.name
+        assert np.median(j[:, [7, 8, 10, 11], 1].min(1)) < 0.2, c.name

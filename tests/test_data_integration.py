@@ -1,7 +1,8 @@
-"""Real motion capture from /work/shared/data: reader FK against CMU's world positions, and
-retargeted CMU (Daz and ASF names), Character Creator and Bandai-Namco clips that must look right.
+"""Real motion capture from <repository>/../shared/data (or $UDE_DATA; see conftest.py):
+reader FK against CMU's world positions, and retargeted CMU (Daz and ASF names),
+Character Creator and Bandai-Namco clips that must look right.
 
-Skips, with the reason, when the archives are absent (a user's clone, most CI runners).
+Skips, with the reason, when the archives are absent (a user's clone; CI has them).
 Only the needed members are unpacked; the stream stops once they are found, so this
 takes seconds although .tar.xz cannot seek (measured: ~0.1 s for the Bandai walk, which
 sits near the start of its archive, ~2 s for the CMU members; the whole Bandai archive
@@ -22,9 +23,6 @@ from ude_core.motion import rotations as rot
 from ude_core.io.bvh import read_bvh
 from ude_core.io.bvh_to_smpl import bvh_to_motion, plan_retarget
 
-DATA = Path(os.environ.get("UDE_DATA", "/work/shared/data"))
-CMU = DATA / "cmu-mocap-subset.tar.xz"
-BANDAI = DATA / "bandai-namco-motion.tar.xz"
 CMU_MEMBERS = {
     "asf": "przestr/data/16/16_01.bvh",  # jump, CMU's own ASF names, 30 fps
     "csv": "przestr/data/16/16_01_worldpos.csv",
@@ -58,12 +56,11 @@ def _extract(archive: Path, members: dict[str, str], dest: Path) -> tuple[dict[s
 
 
 @pytest.fixture(scope="session")
-def clips(tmp_path_factory):
-    if not CMU.is_file() or not BANDAI.is_file():
-        pytest.skip(f"motion archives not found in {DATA} (see /work/shared/data/README.md)")
+def clips(tmp_path_factory, shared_data):
+    cmu, bandai = shared_data("cmu-mocap-subset.tar.xz", "bandai-namco-motion.tar.xz")
     dest = tmp_path_factory.mktemp("ude-data")
-    files, t_cmu = _extract(CMU, CMU_MEMBERS, dest)
-    more, t_bandai = _extract(BANDAI, BANDAI_MEMBERS, dest)
+    files, t_cmu = _extract(cmu, CMU_MEMBERS, dest)
+    more, t_bandai = _extract(bandai, BANDAI_MEMBERS, dest)
     files.update(more)
     print(f"\nunpacked CMU members in {t_cmu:.1f} s, the Bandai walk in {t_bandai:.1f} s")
     return files

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -119,11 +120,11 @@ def toml_value(v) -> str:
     if isinstance(v, float):
         return "nan" if math.isnan(v) else ("inf" if v > 0 else "-inf") if math.isinf(v) else repr(v)
     if isinstance(v, str):
-        return json.dumps(v)  # a TOML basic string, near enough (bad escapes are a TOML error)
+        return json.dumps(v, ensure_ascii=False)  # a TOML basic string, near enough (a raw DEL is a TOML error)
     if isinstance(v, list):
         return "[" + ", ".join(toml_value(x) for x in v) + "]"
     if isinstance(v, dict):
-        return "{" + ", ".join(f"{json.dumps(k)} = {toml_value(x)}" for k, x in v.items()) + "}"
+        return "{" + ", ".join(f"{toml_value(k)} = {toml_value(x)}" for k, x in v.items()) + "}"
     raise TypeError(v)
 
 
@@ -138,8 +139,21 @@ OPTION_KEYS = st.sampled_from(["seed", "samples", "decoder", "steps", "temperatu
                                "cleanup"])
 
 
+VALID_SEGMENTS = st.one_of(
+    st.builds(lambda p, s: {"kind": "text", "prompt": p, "seconds": s},
+              st.text(min_size=1, max_size=12).filter(str.strip), st.floats(0.05, MAX_SECONDS)),
+    st.builds(lambda s, d: {"kind": "audio", "path": "a.wav", "start": s, "end": s + d},
+              st.floats(0, 600), st.floats(0.1, 600)))
+
+
+def sometimes(draw, one_in: int = 3) -> bool:
+    return draw(st.integers(1, one_in)) == 2  # (not an end of the range: hypothesis favours those)
+
+
 @st.composite
 def segments(draw):
+    if not sometimes(draw):  # mostly a valid segment, so that whole documents parse now and then
+        return draw(VALID_SEGMENTS)
     seg = draw(st.dictionaries(SEGMENT_KEYS, VALUES, max_size=5))
     if draw(st.booleans()):  # often a plausible segment, so validation gets past the kind
         seg["kind"] = draw(st.sampled_from(["text", "audio"]))
@@ -148,16 +162,17 @@ def segments(draw):
 
 @st.composite
 def job_docs(draw):
-    doc = draw(st.dictionaries(OPTION_KEYS, VALUES, max_size=3))
-    jobs = [dict(draw(st.dictionaries(OPTION_KEYS, VALUES, max_size=2)),
-                 segments=draw(st.one_of(st.lists(segments(), max_size=3), VALUES)),
+    options = st.dictionaries(OPTION_KEYS, VALUES, max_size=3)
+    doc = draw(options) if sometimes(draw) else {}
+    jobs = [dict(draw(options) if sometimes(draw) else {},
+                 segments=draw(VALUES) if sometimes(draw, 4) else draw(st.lists(segments(), min_size=1, max_size=3)),
                  **({"out": draw(VALUES)} if draw(st.booleans()) else {}))
             for _ in range(draw(st.integers(0, 2)))]
     if draw(st.booleans()) and jobs:
         doc.update(jobs[0])  # the single-job form, at the top level
     else:
         doc["jobs"] = jobs
-    return "\n".join(f"{json.dumps(k)} = {toml_value(v)}" for k, v in doc.items()) + "\n"
+    return "\n".join(f"{toml_value(k)} = {toml_value(v)}" for k, v in doc.items()) + "\n"
 
 
 def check_jobs(jobs):
@@ -176,15 +191,23 @@ def check_jobs(jobs):
                 assert seg.start is None or seg.end is None or seg.end > seg.start
 
 
-@FUZZ
-@given(job_docs())
-def test_job_parser_on_generated_documents(text):
-    try:
-        jobs = parse_job_text(text, Path("/jobs"), "fuzz.toml")
-    except UDEError as e:
-        assert str(e).startswith("fuzz.toml") and "\n" not in str(e), str(e)
-        return
-    check_jobs(jobs)
+def test_job_parser_on_generated_documents():
+    seen = Counter()
+
+    @FUZZ
+    @given(job_docs())
+    def parse(text):
+        try:
+            jobs = parse_job_text(text, Path("/jobs"), "fuzz.toml")
+        except UDEError as e:
+            assert str(e).startswith("fuzz.toml") and "\n" not in str(e), str(e)
+            seen["refused"] += 1
+            return
+        check_jobs(jobs)
+        seen["parsed"] += 1
+
+    parse()
+    assert seen["parsed"] >= 5 and seen["refused"] >= 50, seen  # both outcomes get checked
 
 
 @settings(max_examples=100, deadline=None)

@@ -204,11 +204,7 @@ def test_prompts_of_nothing_are_a_clear_error(prompt):
 
 def test_odd_prompts_through_the_minilm_tokenizer():
     """The real tokenizer on every odd prompt (the tokenizer alone: the model is slow to load)."""
-    pytest.importorskip("transformers")
-    try:
-        path = T.minilm_model_dir()
-    except UDEError as e:
-        pytest.skip(str(e))
+    path = T.minilm_model_dir()  # a dependency: its absence is a failure, not a skip
     from transformers import AutoTokenizer
 
     tok = AutoTokenizer.from_pretrained(str(path), local_files_only=True)
@@ -241,6 +237,8 @@ def test_odd_prompts_generate_through_the_cli(model, tmp_path, capsys, words, pr
     code, _, err = run(capsys, "generate", "--model", model, "--text", prompt, "--seconds", 0.4,
                        "--out", tmp_path / "p.npz")
     assert code == 0 and "Traceback" not in err, err
+    m = Motion.load(tmp_path / "p.npz")  # and a motion came out
+    assert m.num_frames == 8 and np.isfinite(m.joints()).all()
 
 
 def test_user_warnings_pass_other_warnings_on():

@@ -18,7 +18,6 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from ude_research.train import train as T
-from ude_research.train.checkpoints import save_checkpoint
 from ude_research.train.options import EXIT_STOPPED, TrainOptions
 from ude_research.train.vq_stage import VQStage
 from ude_core.models.bundle import load_bundle
@@ -85,10 +84,7 @@ def config_file(tmp_path_factory):
 def minilm():
     from ude_core.conditions import text
 
-    try:
-        return text.MiniLMEncoder()
-    except UDEError as e:
-        pytest.skip(str(e))
+    return text.MiniLMEncoder()  # a dependency: its absence is a failure, not a skip
 
 
 def opts(stage, data, out, **kw):

@@ -39,7 +39,9 @@ _JOB_KEYS = {"rig", "export", "render", "fps", "in_place", "nla", "body", "blend
 
 
 @dataclass
-class Task:
+class BatchJob:
+    """One job of the headless batch: what to generate, onto which rig, and what to write."""
+
     segments: tuple[Segment, ...]
     options: Options
     rig: str = "smpl"
@@ -87,7 +89,7 @@ def parse_shard(text: str | None) -> tuple[int, int]:
     return i, n
 
 
-def _route(task: Task, path: str, where: str) -> None:
+def _route(task: BatchJob, path: str, where: str) -> None:
     suffix = Path(path).suffix.lower()
     if suffix == ".blend":
         task.blend = path
@@ -111,7 +113,7 @@ def parse_size(text: str) -> tuple[int, int]:
     return w, h
 
 
-def tasks_from_args(a) -> list[Task]:
+def tasks_from_args(a) -> list[BatchJob]:
     body = {"stand-in": "STAND_IN", "smpl": "SMPL", "none": "NONE"}[a.body]
     common = dict(rig=a.rig, fps=a.fps, in_place=a.in_place, nla=a.nla, body=body,
                   render_size=parse_size(a.render_size))
@@ -126,8 +128,8 @@ def tasks_from_args(a) -> list[Task]:
             where = f"{a.job}: jobs[{k}]"
             unknown = set(job.extra) - _JOB_KEYS
             if unknown:
-                raise UDEError(f"{where}: unknown key(s) {', '.join(sorted(unknown))}")
-            task = Task(job.segments, cli.options_from_args(a, job.options), name=f"job {k}", **common)
+                raise engine.errors.unknown_keys(where, unknown)
+            task = BatchJob(job.segments, cli.options_from_args(a, job.options), name=f"job {k}", **common)
             extra = job.extra
 
             def rel(value, key):
@@ -166,13 +168,13 @@ def tasks_from_args(a) -> list[Task]:
         return tasks
     if a.shard:
         raise UDEError("--shard needs --job")
-    task = Task(segments, cli.options_from_args(a), **common)
+    task = BatchJob(segments, cli.options_from_args(a), **common)
     for path in ([a.out] if a.out else []) + a.export + ([a.render] if a.render else []):
         _route(task, path, "command line")
     return [task]
 
 
-def check_task(task: Task) -> None:
+def check_task(task: BatchJob) -> None:
     for i, seg in enumerate(task.segments):
         seg.validate(f"segment {i + 1}")
         if seg.kind == "audio" and not os.path.isfile(seg.path):
@@ -201,7 +203,7 @@ def split_rig(spec: str) -> tuple[str, str]:
 
 # --- the Blender side --------------------------------------------------------------------
 
-def _scene_for(task: Task, smpl_model: str):
+def _scene_for(task: BatchJob, smpl_model: str):
     import bpy
 
     if task.rig == "smpl":
@@ -233,7 +235,7 @@ def _set_fps(scene, fps: float) -> None:
         scene.render.fps_base = scene.render.fps / fps
 
 
-def run_task(task: Task, pipe, smpl_model: str = "", progress=None) -> dict:
+def run_task(task: BatchJob, pipe, smpl_model: str = "", progress=None) -> dict:
     import bpy
 
     from . import apply as ap

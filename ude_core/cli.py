@@ -12,7 +12,7 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
-from .errors import UDEError
+from .errors import UDEError, unknown_keys
 
 EXIT_USER_ERROR = 2
 
@@ -197,7 +197,7 @@ def _jobs_from_args(a):
         jobs = [Job(j.segments, options_from_args(a, j.options), j.out, j.extra) for j in load_job_file(a.job)]
         for i, job in enumerate(jobs):
             if job.extra:
-                raise UDEError(f"{a.job}: jobs[{i}]: unknown key(s) {', '.join(sorted(job.extra))}")
+                raise unknown_keys(f"{a.job}: jobs[{i}]", job.extra)
         if a.out:
             if len(jobs) > 1:
                 raise UDEError("--out names one file but the job file has several jobs (give each an `out`)")

@@ -18,6 +18,13 @@ class UDEError(Exception):
     """A problem with the user's input, reported as one line."""
 
 
+def unknown_keys(where: str, keys) -> UDEError:
+    """The error for keys a file may not hold, on one line whatever the keys contain
+    (TOML and JSON keys may hold a newline: those are shown quoted)."""
+    shown = ", ".join(k if str(k).isprintable() else repr(k) for k in sorted(map(str, keys)))
+    return UDEError(f"{where}: unknown key(s) {shown}")
+
+
 class UDEWarning(UserWarning):
     """Something the user should know that does not stop the run (a prompt cut to the
     encoder's limit): the CLI prints it as one line, the add-on reports it."""

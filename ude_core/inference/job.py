@@ -25,7 +25,7 @@ import tomllib
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
-from ..errors import UDEError
+from ..errors import UDEError, unknown_keys
 
 MAX_SECONDS = 30 * 60.0  # longer than any song we expect; beyond this is surely a typo
 MAX_JOB_BYTES = 1 << 20
@@ -139,7 +139,7 @@ def _segment(raw, where: str, base: Path) -> Segment:
         raise UDEError(f"{where} must be a table")
     unknown = set(raw) - _SEGMENT_KEYS
     if unknown:
-        raise UDEError(f"{where}: unknown key(s) {', '.join(sorted(unknown))}")
+        raise unknown_keys(where, unknown)
     if "kind" not in raw:
         raise UDEError(f"{where}: needs a kind ('text' or 'audio')")
     kw = {}
@@ -173,6 +173,9 @@ def parse_job_text(text: str, base: Path, name: str = "job") -> list[Job]:
     raw_jobs = doc.get("jobs")
     if raw_jobs is None:
         raw_jobs = [{k: v for k, v in doc.items() if k not in _OPTION_KEYS}]
+    elif stray := set(doc) - _OPTION_KEYS - {"jobs"}:  # beside [[jobs]], only defaults of the options
+        e = unknown_keys(name, stray)
+        raise UDEError(f"{e} (beside [[jobs]] only sampling options may stand; put the rest in each job)")
     if not isinstance(raw_jobs, list) or not raw_jobs:
         raise UDEError(f"{name}: 'jobs' must be a non-empty list of tables")
     defaults = _options(doc, Options(), name)

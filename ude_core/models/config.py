@@ -28,7 +28,7 @@ import dataclasses
 import typing
 from dataclasses import dataclass, field
 
-from ..errors import UDEError
+from ..errors import UDEError, unknown_keys
 
 
 @dataclass
@@ -197,9 +197,9 @@ def _from_dict(cls, d, where: str):
         raise UDEError(f"{where}: expected an object, got {type(d).__name__}")
     hints = typing.get_type_hints(cls)
     names = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(d) - names)
+    unknown = set(d) - names
     if unknown:
-        raise UDEError(f"{where}: unknown key(s) {', '.join(unknown)}")
+        raise unknown_keys(where, unknown)
     kw = {}
     for f in dataclasses.fields(cls):
         if f.name not in d:

@@ -1,0 +1,37 @@
+"""Shared test configuration: where the real motion-capture archives are.
+
+CI clones the repository next to a `shared/` folder, so the archives sit in
+`<repository>/../shared/data`; `UDE_DATA=/some/folder` points elsewhere. Tests that need
+them skip, naming the folder, when an archive is absent (a user's fresh clone).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+DATA_ENV = "UDE_DATA"
+
+
+def shared_data_dir() -> Path:
+    """$UDE_DATA if set, else <repository>/../shared/data."""
+    return Path(os.environ[DATA_ENV]) if os.environ.get(DATA_ENV) else REPO.parent / "shared" / "data"
+
+
+@pytest.fixture(scope="session")
+def shared_data():
+    """A function giving the path of each named archive, skipping the test if one is absent."""
+    folder = shared_data_dir()
+
+    def archives(*names: str) -> list[Path]:
+        paths = [folder / n for n in names]
+        missing = [p.name for p in paths if not p.is_file()]
+        if missing:
+            pytest.skip(f"{', '.join(missing)} not found in {folder} (integration test; set {DATA_ENV} "
+                        "to the folder holding the motion archives)")
+        return paths
+
+    return archives
