@@ -13,6 +13,7 @@ from ude_research.eval import metrics
 from ude_core.post.cleanup import CleanupConfig, clean_motion, plant_feet, two_bone_ik
 from ude_core.motion.contacts import CONTACT_JOINTS, ground_level, spans
 from ude_core.inference.job import Options, parse_job_text
+from ude_core.motion.motion import Motion
 
 LEG_JOINTS = (1, 2, 4, 5, 7, 8, 10, 11)
 UPPER = [j for j in range(24) if j not in LEG_JOINTS and j != 0]
@@ -86,7 +87,7 @@ def test_no_popping():
 
 def test_frames_away_from_contacts_are_untouched():
     raw, _ = walk_motion(20.0, slide=0.1)
-    cfg = CleanupConfig(ground=False, blend=0.1)
+    cfg = CleanupConfig(ground=False, blend=0.1, clearance=0.0)  # the locks alone (the swing: below)
     poses, trans, contacts = plant_feet(raw.poses, raw.trans, raw.fps, config=cfg)
     blend = int(round(cfg.blend * raw.fps))
     near = np.zeros(raw.num_frames, bool)
@@ -97,11 +98,13 @@ def test_frames_away_from_contacts_are_untouched():
     for k in (0, 1):
         for s, e in spans(contacts[:, k]):
             left_free[max(0, s - blend - 1):e + blend + 1] = False
-    # (a swinging foot the lowered pelvis would push under the floor is lifted: not free)
-    j = raw.joints()
-    left_free &= (j[:, 10, 1] + (trans[:, 1] - raw.trans[:, 1]) > 0.02)
     assert left_free.sum() > 5
-    assert np.array_equal(poses[left_free][:, [1, 4, 7]], raw.poses[left_free][:, [1, 4, 7]])
+    # the free foot goes where it went, moved over the floor only as the pelvis was (where
+    # the pelvis is lowered for the other leg, the free knee bends to keep the foot's height)
+    before, after = raw.joints().astype(np.float64), Motion(20.0, trans, poses).joints().astype(np.float64)
+    over_floor = (trans - raw.trans) * [1.0, 0.0, 1.0]
+    moved = after[:, [7, 10]] - before[:, [7, 10]] - over_floor[:, None]
+    assert np.abs(moved[left_free]).max() < 1e-4
     assert np.array_equal(poses[:, UPPER], raw.poses[:, UPPER])  # the upper body is never rotated
 
 
@@ -124,8 +127,8 @@ def test_grounding_removes_float_and_sinking(lift):
     assert ground.min() > -0.003
     before = metrics.foot_metrics(raw.joints(), 20.0, clean.contacts)
     after = metrics.foot_metrics(clean.joints(), 20.0, clean.contacts)
-    if lift > 0:
-        assert before["float"] > 0.04 and after["float"] < 0.005
+    if lift > 0:  # a planted foot may keep up to CleanupConfig.touch (1 cm) of its own height
+        assert before["float"] > 0.04 and after["float"] < CleanupConfig().touch
     else:
         assert before["penetration"] > 0.02 and after["penetration"] < 0.001
 
@@ -179,3 +182,33 @@ def test_pipeline_applies_the_switch(tmp_path):
     expected = clean_motion(off)
     assert np.allclose(on.poses, expected.poses) and np.allclose(on.trans, expected.trans)
     assert (on.contacts == expected.contacts).all()
+
+
+def test_a_shuffling_swing_is_lifted_and_a_high_step_left_alone():
+    from ude_core.post.cleanup import swing_clearance
+
+    down = np.zeros(40, bool)
+    down[:10] = down[30:] = True  # a 1 s swing at 20 fps... too long for a step's swing
+    toe = np.zeros((40, 3))
+    toe[:, 2] = np.linspace(0, 1.2, 40)
+    assert not swing_clearance(down, toe, 20.0, CleanupConfig()).any()
+    down[:] = False
+    down[:14] = down[26:] = True  # a 0.6 s swing over about 0.4 m
+    clear = swing_clearance(down, toe, 20.0, CleanupConfig())
+    assert not clear[down].any() and clear[14:26].min() > 0
+    step = float(np.linalg.norm(np.diff(toe[13:27, [0, 2]], axis=0), axis=-1).sum())
+    assert clear.max() == pytest.approx(0.1 * step * np.sin(np.pi * 6 / 13), rel=1e-6)
+
+    # through the clean-up: a walk whose swinging toe skims the floor gets its toe lifted
+    raw, stance = walk_motion(20.0)
+    raw.poses[:, 4:6, 0] *= 0.2  # hardly bent knees in the swing: the toe drags
+    contacts = np.repeat(stance, 2, axis=1)  # heel and toe of each foot: the true stance
+    poses, trans, _ = plant_feet(raw.poses, raw.trans, 20.0, contacts=contacts)
+    for foot, toe in ((0, 10), (1, 11)):
+        swing = ~stance[:, foot]
+        mid = swing & np.roll(swing, 3) & np.roll(swing, -3)  # well inside a swing ...
+        down = np.flatnonzero(stance[:, foot])
+        mid[:down[0]] = mid[down[-1]:] = False  # ... between two footfalls, not at the clip's ends
+        assert raw.joints()[mid, toe, 1].min() < 0.02
+        assert Motion(20.0, trans, poses).joints()[mid, toe, 1].min() > 0.03
+    assert np.array_equal(poses[:, UPPER], raw.poses[:, UPPER])

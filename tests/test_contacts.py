@@ -71,8 +71,17 @@ def test_same_spans_in_seconds_at_any_frame_rate():
     assert (back == c20).mean() > 0.95
 
 
-def test_a_fast_foot_near_the_floor_is_no_contact():
-    m, _ = walk_motion(20.0, slide=1.5)  # skating at 1.5 m/s: not planted
+def test_a_stance_foot_gliding_under_the_body_is_still_a_contact():
+    # a decoded walk's feet often slide while they carry the body: that is what the
+    # clean-up must lock, so the detector must not wait for the foot to stop
+    m, stance = walk_motion(20.0, slide=0.6)
+    c = detect_contacts(m.joints(), 20.0)
+    for foot in range(2):
+        _edges_match(c[:, 2 * foot + 1], stance[:, foot], 2)
+
+
+def test_a_foot_sweeping_fast_over_the_floor_is_no_contact():
+    m, _ = walk_motion(20.0, slide=3.0)  # faster than any stance glides: a swing
     assert not detect_contacts(m.joints(), 20.0).any()
 
 

@@ -224,3 +224,26 @@ def test_retrieval_accuracy_and_candidates():
     assert 5 not in c[1] and all(len(set(row)) == 61 for row in c)
     small = M.retrieval_candidates([0, 1], [{0}, {1}], 4, 61, rng)
     assert small.shape == (2, 4)  # only 4 distinct texts: everything is a candidate
+
+
+def _feet_moving(speed: float, height: float, fps: float, seconds: float = 2.0) -> np.ndarray:
+    """Joints whose ankles and toes slide along +X at `speed` m/s, `height` above the floor."""
+    t = np.arange(int(round(seconds * fps))) / fps
+    j = np.zeros((len(t), 24, 3))
+    j[:, :, 1] = 1.0
+    j[:, [7, 8, 10, 11], 1] = height
+    j[:, :, 0] = (speed * t)[:, None]
+    return j
+
+
+def test_skating_ratio_is_gmds_measure_at_any_frame_rate():
+    from ude_research.eval.metrics import skating_ratio
+
+    for fps in (20.0, 30.0, 60.0):
+        skating, near = skating_ratio(_feet_moving(1.0, 0.02, fps), fps)
+        assert near == 4 * 39 and skating == near  # 2 s at 20 steps a second, four joints
+        assert skating_ratio(_feet_moving(0.4, 0.02, fps), fps)[0] == 0  # 2 cm a step: not skating
+        assert skating_ratio(_feet_moving(0.6, 0.02, fps), fps)[0] == 4 * 39  # 3 cm a step: skating
+        assert skating_ratio(_feet_moving(3.0, 0.08, fps), fps) == (0, 0)  # off the floor: not counted
+    # the floor may be elsewhere than y = 0
+    assert skating_ratio(_feet_moving(1.0, 0.52, 20.0), 20.0, floor=0.5)[0] == 4 * 39

@@ -31,6 +31,16 @@ class ContactConfig:
     height_off: float = 0.06  # contact ends above this
     speed_on: float = 0.30  # m/s: contact may start below this
     speed_off: float = 0.55  # contact ends above this
+    # A generated foot often slides while it bears the body's weight: its stance is slow only
+    # next to its swing. The speed limits grow by these fractions of the body's own speed
+    # over the floor, so a stance foot gliding under a travelling body is still a contact
+    # (and gets locked), while a foot at rest needs the plain limits above.
+    body_on: float = 0.35
+    body_off: float = 0.5
+    # A joint touching the floor bears weight even while a decoded foot glides over it ...
+    touch_height: float = 0.015
+    touch_speed: float = 1.5
+    lift_off: float = 0.02  # metres: a heel's contact ends when it rises this far above its lowest point in it
     min_span: float = 0.1  # seconds: shorter contacts are noise
     min_gap: float = 0.1  # seconds: shorter lifts are noise
 
@@ -66,6 +76,17 @@ def joint_speeds(positions: np.ndarray, fps: float) -> np.ndarray:
     return np.linalg.norm(np.gradient(positions, axis=0), axis=-1) * fps
 
 
+def body_speed(joints: np.ndarray, fps: float, window: float = 0.5) -> np.ndarray:
+    """(T,) the pelvis's speed over the floor, averaged over `window` seconds: the body's
+    travel, not the sway of a single step."""
+    if len(joints) < 2:
+        return np.zeros(len(joints))
+    speed = joint_speeds(joints[:, :1] * [1.0, 0.0, 1.0], fps)[:, 0]
+    r = max(1, int(round(window * fps / 2)))
+    padded = np.pad(speed, r, mode="edge")
+    return np.convolve(padded, np.full(2 * r + 1, 1.0 / (2 * r + 1)), mode="valid")
+
+
 def spans(column: np.ndarray) -> list[tuple[int, int]]:
     """[start, end) frame ranges where a boolean column is true."""
     c = np.concatenate([[False], np.asarray(column, dtype=bool), [False]])
@@ -93,12 +114,20 @@ def detect_contacts(joints, fps: float, skeleton: Skeleton | None = None,
     pos = j[:, CONTACT_JOINTS]
     height = pos[..., 1] - floor - rest_heights(skeleton)
     speed = joint_speeds(pos, fps)
-    on = (height < cfg.height_on) & (speed < cfg.speed_on)
-    stay = (height < cfg.height_off) & (speed < cfg.speed_off)
+    body = body_speed(j, fps)[:, None]
+    # ... unless it is plainly the swinging one: much faster than the other foot
+    swinging = speed > 2.0 * speed[:, list(CONTACT_MIRROR)] + 0.2
+    touch = (height < cfg.touch_height) & (speed < cfg.touch_speed) & ~swinging
+    on = ((height < cfg.height_on) & (speed < cfg.speed_on + cfg.body_on * body)) | touch
+    stay = ((height < cfg.height_off) & (speed < cfg.speed_off + cfg.body_off * body)) | touch
     out = np.zeros(on.shape, dtype=bool)
     state = np.zeros(4, dtype=bool)
+    lowest = np.zeros(4)
+    # a heel leaves the floor while its toe pushes off: it ends as soon as it rises
+    lift_off = np.array([cfg.lift_off, np.inf, cfg.lift_off, np.inf])
     for t in range(len(j)):
-        state = np.where(state, stay[t], on[t])
+        lowest = np.where(state, np.minimum(lowest, height[t]), height[t])
+        state = np.where(state, stay[t] & (height[t] < lowest + lift_off), on[t])
         out[t] = state
     min_span = max(1, int(round(cfg.min_span * fps)))
     min_gap = max(1, int(round(cfg.min_gap * fps)))

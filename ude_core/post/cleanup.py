@@ -42,6 +42,12 @@ class CleanupConfig:
     ground: bool = True  # move the clip onto the floor first
     soft: float = 0.02  # fraction of the leg's reach over which IK softens near full stretch
     max_drop: float = 0.10  # metres the pelvis may be lowered to let a locked foot reach
+    # Real planted toes stand about a centimetre above the floor (the joint is inside the
+    # foot): a lock keeps a foot that near the floor at its own height.
+    touch: float = 0.01
+    clearance: float = 0.1  # the toe's least height mid-swing, as a fraction of the step's length
+    max_clearance: float = 0.12  # metres
+    max_swing: float = 0.8  # seconds: a longer time off the floor is no step's swing
 
 
 # --- small vector helpers (batched over the leading axis) --------------------------------
@@ -193,7 +199,7 @@ def _on_sphere(anchor: np.ndarray, point: np.ndarray, radius: float) -> np.ndarr
 
 
 def _foot_targets(j: np.ndarray, contacts: np.ndarray, foot: int, foot_length: float,
-                  rest_heel: float, ground: np.ndarray):
+                  rest_heel: float, ground: np.ndarray, touch: float):
     """One fixed target per heel span and per toe span of one foot (lists of (3,))."""
     ankle, toe = LEGS[foot][2], LEGS[foot][3]
     heel_spans = spans(contacts[:, 2 * foot])
@@ -201,13 +207,13 @@ def _foot_targets(j: np.ndarray, contacts: np.ndarray, foot: int, foot_length: f
     heel_t = []
     for s, e in heel_spans:
         p = j[s:e, ankle].mean(axis=0)
-        # the foot's lowest point during the span goes onto the floor
-        p[1] = max(p[1] - float(np.median(ground[s:e])), rest_heel)
+        # the foot's lowest point during the span goes onto the floor, or within `touch` of it
+        p[1] = max(p[1] - max(float(np.median(ground[s:e])) - touch, 0.0), rest_heel)
         heel_t.append(p)
     toe_t = []
     for s, e in toe_spans:
         p = j[s:e, toe].mean(axis=0)
-        p[1] = 0.0
+        p[1] = min(max(p[1], 0.0), touch)
         toe_t.append(p)
     # overlapping heel and toe locks must agree on the foot's length
     for i, (s, e) in enumerate(toe_spans):
@@ -223,6 +229,26 @@ def _foot_targets(j: np.ndarray, contacts: np.ndarray, foot: int, foot_length: f
         for k in rest:
             heel_t[k] = _on_sphere(toe_t[i], heel_t[k], foot_length)
     return heel_t, toe_t
+
+
+def swing_clearance(down: np.ndarray, toe: np.ndarray, fps: float, cfg: "CleanupConfig") -> np.ndarray:
+    """(T,) the least height of the toe while a foot swings from one contact to its next:
+    h * sin(pi * phase) over the swing, so it leaves and lands on the floor, with h the
+    fraction `cfg.clearance` of the toe's travel over the floor in that swing (real gait:
+    about a tenth of the stride), at most `cfg.max_clearance`. A decoded foot often drags
+    its toe along the floor through the swing, a shuffle the eye reads as sliding; a short
+    step keeps a low swing. Swings longer than `cfg.max_swing` seconds (a hop, a dance
+    figure) and the ends of the clip are left alone."""
+    clear = np.zeros(len(down))
+    if cfg.clearance <= 0:
+        return clear
+    runs = spans(down)
+    for (_, e0), (s1, _) in zip(runs[:-1], runs[1:]):
+        if 2 <= s1 - e0 <= cfg.max_swing * fps:
+            travel = float(np.linalg.norm(np.diff(toe[e0 - 1:s1 + 1, [0, 2]], axis=0), axis=-1).sum())
+            height = min(cfg.clearance * travel, cfg.max_clearance)
+            clear[e0:s1] = height * np.sin(np.pi * (np.arange(e0, s1) - e0 + 1) / (s1 - e0 + 1))
+    return clear
 
 
 # --- the whole clean-up ----------------------------------------------------------------------
@@ -257,7 +283,7 @@ def plant_feet(poses, trans, fps: float, skeleton: Skeleton | None = None,
     plans = []
     for foot, (hip, knee, ankle, toe) in enumerate(LEGS):
         foot_length = float(np.linalg.norm(offsets[toe]))
-        ht, tt = _foot_targets(j, contacts, foot, foot_length, rest_heel, ground)
+        ht, tt = _foot_targets(j, contacts, foot, foot_length, rest_heel, ground, cfg.touch)
         heel_d, heel_w = _offsets(contacts[:, 2 * foot], ht, j[:, ankle], blend)
         toe_d, toe_w = _offsets(contacts[:, 2 * foot + 1], tt, j[:, toe], blend)
         toe_p = j[:, toe] + toe_d
@@ -318,11 +344,15 @@ def plant_feet(poses, trans, fps: float, skeleton: Skeleton | None = None,
     for foot, (hip, knee, ankle, toe) in enumerate(LEGS):
         a, foot_vec, toe_p, toe_w, heel_w, weight, toe_down = plans[foot]
         a = a.copy()
-        a += (1.0 - weight)[:, None] * shift  # the free part of the leg goes with the pelvis
+        # the free part of the leg goes with the pelvis over the floor, not down: a lowered
+        # pelvis must not drag a swinging foot along the floor
+        a += (1.0 - weight)[:, None] * shift * [1.0, 0.0, 1.0]
         # no sinking: a foot whose toe or heel would go under the floor is lifted onto it
-        # (a fully locked toe is on the floor already, and its ankle must stay a foot away)
+        # (a fully locked toe is on the floor already, and its ankle must stay a foot away),
+        # and a stepping foot's toe clears the floor (swing_clearance)
         toe_y = (1.0 - toe_w) * (a[:, 1] + foot_vec[:, 1]) + toe_w * toe_p[:, 1]
-        lift = np.where(~toe_down, np.maximum(0.0, -np.minimum(toe_y, a[:, 1] - rest_heel)), 0.0)
+        clear = swing_clearance(contacts[:, 2 * foot] | toe_down, j[:, toe], fps, cfg)
+        lift = np.where(~toe_down, np.maximum(0.0, np.maximum(clear - toe_y, rest_heel - a[:, 1])), 0.0)
         lift *= 1.0 - heel_w  # a locked heel stays; its toe is turned up instead
         a[:, 1] += lift
         toe_p = toe_p.copy()

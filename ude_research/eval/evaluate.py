@@ -48,8 +48,9 @@ METHODS = ("model", "ground_truth", "nearest_neighbour", "wrong_music")
 ERROR_KEYS = ("ape", "ape_root", "ave", "ave_root", "avar", "avar_root")
 DIST_KEYS = ("fid_k", "fid_m", "div_k", "div_m")
 FOOT_KEYS = ("skate", "skate_share", "penetration", "float")
-TEXT_KEYS = ("n", "top1", "top5") + DIST_KEYS + ERROR_KEYS + FOOT_KEYS
-MUSIC_KEYS = ("n", "bas") + DIST_KEYS + ERROR_KEYS + FOOT_KEYS
+SKATING_KEYS = ("skating_ratio_raw", "skating_ratio_clean")
+TEXT_KEYS = ("n", "top1", "top5") + DIST_KEYS + ERROR_KEYS + FOOT_KEYS + SKATING_KEYS
+MUSIC_KEYS = ("n", "bas") + DIST_KEYS + ERROR_KEYS + FOOT_KEYS + SKATING_KEYS
 RETRIEVAL_CANDIDATES = 61
 FPS = 20
 MUSIC_PREFIX = "dataset-music:"
@@ -204,8 +205,7 @@ def evaluate(opts: EvalOptions, text_encoder=None) -> dict:
 
     # the model, then the baselines -------------------------------------------------------
     gen_text, gen_music, feet = _generate(pipe, ds, text, music, opts)
-    feet["ground_truth"] = {"text": [metrics.foot_metrics(dataset_joints(ds, c), FPS) for c in text],
-                            "music": [metrics.foot_metrics(dataset_joints(ds, c), FPS) for c in music]}
+    feet["ground_truth"] = {"text": [_real_feet(ds, c) for c in text], "music": [_real_feet(ds, c) for c in music]}
 
     # nearest neighbour by text ---------------------------------------------------------
     nn_text, nn_music_idx, nn_music = _nearest_neighbours(ds, text, music, text_encoder, notes)
@@ -240,6 +240,9 @@ def evaluate(opts: EvalOptions, text_encoder=None) -> dict:
         for modality, rows in feet.get(name, {}).items():
             if rows and results[name][modality]["n"]:
                 results[name][modality].update({k: float(np.mean([r[k] for r in rows])) for k in FOOT_KEYS})
+                for when in ("raw", "clean"):  # every step of every clip counts, not a mean of clips
+                    steps = np.sum([r[f"skating_{when}"] for r in rows], axis=0)
+                    results[name][modality][f"skating_ratio_{when}"] = float(steps[0] / max(steps[1], 1))
 
     return {
         "format": FORMAT, "format_version": FORMAT_VERSION,
@@ -267,6 +270,12 @@ def evaluate(opts: EvalOptions, text_encoder=None) -> dict:
                       "(m/s) error, *_root: pelvis only; avar: TEMOS average variance error (m^2)",
             "generation": "one sample per clip, seed = options.seed + clip index, text clips from "
                           "their first text with the clip's length, music clips from their music",
+            "skating_ratio": "GMD / OmniControl foot-skating ratio (metrics.skating_ratio): among the "
+                             f"1/{metrics.SKATING_RATE:g} s steps in which an ankle or toe joint stays within "
+                             f"{100 * metrics.SKATING_HEIGHT:g} cm of the floor (y = 0), the share moving more than "
+                             f"{100 * metrics.SKATING_STEP:g} cm over it; pooled over every step of every clip; "
+                             "_raw before the foot clean-up, _clean after it (ude_core.post.cleanup.clean_motion); "
+                             "contacts play no part",
             "feet": "world joints, floor y = 0 (metrics.foot_metrics); skate: mean horizontal speed "
                     "(m/s) of heel/toe joints between consecutive contact frames, skate_share: share "
                     f"faster than {metrics.SKATE_SPEED} m/s; penetration: mean depth (m) of the feet's "
@@ -292,7 +301,9 @@ def _generate(pipe, ds, text, music, opts: EvalOptions) -> tuple[list, list]:
     """One motion per clip, of the clip's length: from its first text or from its music."""
     from ude_core.inference.job import Segment
 
-    options = _sampling(opts)
+    # generated without the clean-up, which runs here, so the feet are measured before and
+    # after it on the same motion (the pipeline's clean-up is the same clean_motion call)
+    options = _sampling(opts) | {"cleanup": False}
     gen_text, gen_music = [], []
     feet = {"text": [], "music": []}
     for i, c in enumerate(text):
@@ -300,26 +311,47 @@ def _generate(pipe, ds, text, music, opts: EvalOptions) -> tuple[list, list]:
             _say(f"model: text clip {i + 1}/{len(text)}")
         seg = Segment("text", prompt=c.texts[0], seconds=c.length / FPS)
         (m,) = pipe.generate([seg], Options(seed=opts.seed + i, **options))
+        m, row = _feet(m, opts.cleanup)
         gen_text.append(_motion_joints(m))
-        feet["text"].append(_feet(m))
+        feet["text"].append(row)
     for i, c in enumerate(music):
         _say(f"model: music clip {i + 1}/{len(music)}")
         key = MUSIC_PREFIX + c.name
         pipe.music[key] = ds.clip_audio(c)
         (m,) = pipe.generate([Segment("audio", path=key)], Options(seed=opts.seed + 100003 + i, **options))
         del pipe.music[key]
+        m, row = _feet(m, opts.cleanup)
         gen_music.append(_motion_joints(m))
-        feet["music"].append(_feet(m))
+        feet["music"].append(row)
     return gen_text, gen_music, {"model": feet}
 
 
-def _feet(motion) -> dict:
-    """Foot metrics of a generated motion, on its world joints and its own contacts."""
-    contacts = motion.contacts
-    if abs(motion.fps - FPS) > 1e-6:
-        motion = motion.resample(FPS)
-        contacts = motion.contacts
-    return metrics.foot_metrics(motion.joints(), FPS, contacts)
+def _feet(raw, cleanup: bool) -> tuple:
+    """The generated motion as the user gets it (cleaned when `cleanup`), and its foot
+    figures: foot_metrics on its own contacts, and the skating counts before and after."""
+    from ude_core.post.cleanup import clean_motion
+
+    if abs(raw.fps - FPS) > 1e-6:
+        raw = raw.resample(FPS)
+    clean = clean_motion(raw)
+    motion = clean if cleanup else raw
+    row = metrics.foot_metrics(motion.joints(), FPS, motion.contacts)
+    row["skating_raw"] = metrics.skating_ratio(raw.joints(), FPS)
+    row["skating_clean"] = metrics.skating_ratio(clean.joints(), FPS)
+    return motion, row
+
+
+def _real_feet(ds, clip) -> dict:
+    """The same figures for a real clip: its own motion, and the clean-up's of it."""
+    from ude_core.post.cleanup import clean_motion
+
+    from ude_research.eval.retrieval_model import dataset_motion
+
+    real = dataset_motion(ds, clip)
+    row = metrics.foot_metrics(real.joints(), FPS)
+    row["skating_raw"] = metrics.skating_ratio(real.joints(), FPS)
+    row["skating_clean"] = metrics.skating_ratio(clean_motion(real).joints(), FPS)
+    return row
 
 
 def _retrieval(evaluator, text, motion_sets: dict, opts: EvalOptions, notes: list) -> tuple[dict, dict]:
@@ -447,10 +479,13 @@ def markdown_table(result: dict) -> str:
     feet = [(f"{_LABELS[m]}, {modality}", r[m][modality]) for m in METHODS for modality in ("text", "music")
             if r[m][modality]["n"] and r[m][modality].get("skate") is not None]
     if feet:
-        lines += ["**Feet** (contact joints, floor y = 0)", "",
-                  "| Motion | Skate cm/s | Sliding % | Penetration mm | Float mm |", "|---|---:|---:|---:|---:|"]
-        lines += [f"| {label} | {100 * sec['skate']:.2f} | {100 * sec['skate_share']:.1f} | "
-                  f"{1000 * sec['penetration']:.2f} | {1000 * sec['float']:.2f} |" for label, sec in feet]
+        lines += ["**Feet** (contact joints, floor y = 0; skating ratio: GMD's, on the joints alone)", "",
+                  "| Motion | Skating ratio before clean-up | after | Skate cm/s | Sliding % | Penetration mm | "
+                  "Float mm |", "|---|---:|---:|---:|---:|---:|---:|"]
+        lines += [f"| {label} | {_fmt(sec.get('skating_ratio_raw'), 'err')} | "
+                  f"{_fmt(sec.get('skating_ratio_clean'), 'err')} | {100 * sec['skate']:.2f} | "
+                  f"{100 * sec['skate_share']:.1f} | {1000 * sec['penetration']:.2f} | {1000 * sec['float']:.2f} |"
+                  for label, sec in feet]
         lines.append("")
     lines.append("APE/AVE in metres and m/s; FID and diversity on kinetic (k) and geometric (m) "
                  "features at 20 fps; BAS at 60 fps (sigma 3 frames).")

@@ -8,11 +8,14 @@ the contacts the clean-up found (so the two columns count the same frames):
 - music: the model from the music of up to `--clips` test clips with music;
 - real: those test clips' own motion (the clean-up should change real feet very little).
 
-Figures: foot skate (cm/s) and the share of contact steps sliding faster than 2 cm/s,
+Figures: the foot-skating ratio of GMD (`metrics.skating_ratio`: judged on the joints
+alone, whatever contacts any detector found; every step of every clip pooled), foot
+skate (cm/s) and the share of contact steps sliding faster than 2 cm/s,
 floor penetration and float (mm), the largest movement of a planted joint within one
 contact span (mm), how far the pelvis moved as a whole (the clip's one floor shift, mm), how
 far the other joints moved besides that shift (non-leg joints, mean and max, mm), and the
-99th percentile of knee speed (a pop would show there).
+99th percentile of knee speed (a pop would show there) and the least knee bend (below zero
+a knee bends backwards).
 """
 
 from __future__ import annotations
@@ -44,8 +47,11 @@ def compare(raw) -> dict:
     for k in range(4):
         for s, e in spans(c[:, k]):
             hold = max(hold, float(np.ptp(jc[s:e, CONTACT_JOINTS[k]], axis=0).max()))
-    for f, j in ((before, jr), (after, jc)):  # popping would show as knee speed peaks
+    for f, j, m in ((before, jr, raw), (after, jc, clean)):  # popping would show as knee speed peaks
         f["knee_p99"] = float(np.percentile(np.linalg.norm(np.diff(j[:, [4, 5]], axis=0), axis=-1), 99) * raw.fps)
+        # SMPL's knees flex about their X axis: below zero they would bend backwards
+        f["knee_bend_min"] = float(np.asarray(m.poses)[:, [4, 5], 0].min())
+        f["skating"] = metrics.skating_ratio(j, raw.fps)
     return {"before": before, "after": after, "floor_shift": abs(shift), "other_mean": float(moved.mean()),
             "other_max": float(moved.max()), "hold": hold, "frames": raw.num_frames}
 
@@ -53,7 +59,10 @@ def compare(raw) -> dict:
 def summary(rows: list[dict]) -> dict:
     out = {}
     for when in ("before", "after"):
-        out[when] = {k: float(np.mean([r[when][k] for r in rows])) for k in rows[0][when]}
+        out[when] = {k: float(np.mean([r[when][k] for r in rows])) for k in rows[0][when] if k != "skating"}
+        steps = np.sum([r[when]["skating"] for r in rows], axis=0)  # every step of every clip
+        out[when]["skating_ratio"] = float(steps[0] / max(steps[1], 1))
+        out[when]["knee_bend_min"] = float(np.min([r[when]["knee_bend_min"] for r in rows]))
     for k in ("floor_shift", "other_mean", "hold"):
         out[k] = float(np.mean([r[k] for r in rows]))
     out["other_max"] = float(np.max([r["other_max"] for r in rows]))
@@ -63,18 +72,19 @@ def summary(rows: list[dict]) -> dict:
 
 
 def table(results: dict) -> str:
-    lines = ["| Motion | | Skate cm/s | Sliding % | Penetration mm | Float mm | Knee speed p99 m/s | "
-             "Planted joint moves mm (mean / max) | Other joints move mm (mean / max) | Floor shift mm |",
-             "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    lines = ["| Motion | | Skating ratio | Skate cm/s | Sliding % | Penetration mm | Float mm | Knee speed p99 m/s | "
+             "Least knee bend rad | Planted joint moves mm (mean / max) | Other joints move mm (mean / max) | "
+             "Floor shift mm |",
+             "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for name, s in results.items():
         for when in ("before", "after"):
             f = s[when]
             extra = (f"{1000 * s['hold']:.2f} / {1000 * s['hold_max']:.2f} | "
                      f"{1000 * s['other_mean']:.1f} / {1000 * s['other_max']:.1f} | {1000 * s['floor_shift']:.1f}"
                      if when == "after" else "| |")
-            lines.append(f"| {name} ({s['clips']} clips) | {when} | {100 * f['skate']:.2f} | "
+            lines.append(f"| {name} ({s['clips']} clips) | {when} | {f['skating_ratio']:.3f} | {100 * f['skate']:.2f} | "
                          f"{100 * f['skate_share']:.1f} | {1000 * f['penetration']:.2f} | "
-                         f"{1000 * f['float']:.2f} | {f['knee_p99']:.2f} | {extra} |")
+                         f"{1000 * f['float']:.2f} | {f['knee_p99']:.2f} | {f['knee_bend_min']:.2f} | {extra} |")
     return "\n".join(lines) + "\n"
 
 
@@ -88,9 +98,9 @@ def main() -> int:
     a = ap.parse_args()
 
     from ude_core.models.bundle import load_bundle
-    from ude_research.data.dataset import MotionDataset, face_forward
+    from ude_research.data.dataset import MotionDataset
     from ude_research.eval.evaluate import MUSIC_PREFIX, _DatasetMusicPipeline
-    from ude_core.motion.features import decode
+    from ude_research.eval.retrieval_model import dataset_motion
     from ude_core.inference.job import Options, Segment
     from ude_core.inference.pipeline import default_model_dir
 
@@ -115,7 +125,7 @@ def main() -> int:
         del pipe.music[key]
         rows["music"].append(compare(m))
     for c in text + music:
-        rows["real"].append(compare(decode(face_forward(ds.clip_features(c), ds.frame_repr), ds.frame_repr, 20.0)))
+        rows["real"].append(compare(dataset_motion(ds, c)))
     results = {"generated from text": summary(rows["text"]), "generated from music": summary(rows["music"]),
                "real test clips": summary(rows["real"])}
     print(table(results), end="")

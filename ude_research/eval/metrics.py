@@ -37,7 +37,7 @@ from __future__ import annotations
 import numpy as np
 
 from ude_core.errors import UDEError
-from ude_core.motion.beats import check_joints
+from ude_core.motion.beats import check_joints, resample_joints
 
 
 # SMPL joints used by the geometric relations
@@ -294,6 +294,25 @@ def retrieval_candidates(true_index, excluded, pool_size: int, count: int, rng) 
 # --- feet ----------------------------------------------------------------------------------
 
 SKATE_SPEED = 0.02  # m/s: a planted foot moving faster than this slides
+# The foot-skating ratio of GMD (Karunratanakul et al. 2023) and OmniControl: among the
+# steps of 1/20 s in which a foot joint (ankle or toe) stays within 5 cm of the floor, the
+# share in which it moves more than 2.5 cm over the floor.
+SKATING_RATE = 20.0  # steps per second
+SKATING_HEIGHT = 0.05  # metres above the floor
+SKATING_STEP = 0.025  # metres over the floor per step
+
+
+def skating_ratio(joints, fps: float, floor: float = 0.0) -> tuple[int, int]:
+    """The foot-skating ratio's counts, (skating steps, steps near the floor), of world
+    joints (T, 24, 3) at any frame rate (resampled to 20 fps first) with the floor at
+    y = `floor`; counts, so that many clips pool into one ratio. Contacts play no part: it
+    judges the feet as a viewer sees them, whatever any detector decided."""
+    from ude_core.motion.contacts import CONTACT_JOINTS
+
+    j = resample_joints(check_joints(joints), fps, SKATING_RATE)[:, CONTACT_JOINTS]
+    near = (j[1:, :, 1] - floor < SKATING_HEIGHT) & (j[:-1, :, 1] - floor < SKATING_HEIGHT)
+    step = np.linalg.norm(np.diff(j[..., [0, 2]], axis=0), axis=-1)
+    return int((near & (step > SKATING_STEP)).sum()), int(near.sum())
 
 
 def foot_metrics(joints, fps: float, contacts=None) -> dict[str, float]:

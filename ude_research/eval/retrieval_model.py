@@ -91,13 +91,17 @@ def motion_inputs(joints: np.ndarray, fps: float = EVAL_FPS) -> np.ndarray:
     return np.concatenate([local.reshape(len(j), -1), vel.reshape(len(j), -1)], 1).astype(np.float32)
 
 
-def dataset_joints(ds, clip) -> np.ndarray:
-    """World joints (T, 24, 3) at 20 fps of a dataset clip, turned to face +Z at frame 0."""
+def dataset_motion(ds, clip):
+    """A dataset clip as a Motion at 20 fps, turned to face +Z at frame 0."""
     from ude_research.data.dataset import face_forward
     from ude_core.motion.features import decode
 
-    features = face_forward(ds.clip_features(clip), ds.frame_repr)
-    return decode(features, ds.frame_repr, fps=EVAL_FPS).joints().astype(np.float64)
+    return decode(face_forward(ds.clip_features(clip), ds.frame_repr), ds.frame_repr, fps=EVAL_FPS)
+
+
+def dataset_joints(ds, clip) -> np.ndarray:
+    """World joints (T, 24, 3) at 20 fps of a dataset clip, turned to face +Z at frame 0."""
+    return dataset_motion(ds, clip).joints().astype(np.float64)
 
 
 def pooled_text_embeddings(encoder, texts: list[str], batch: int = 128) -> np.ndarray:
