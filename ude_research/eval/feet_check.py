@@ -6,7 +6,9 @@ Three kinds of motion, each measured raw and after `ude_core.post.cleanup.clean_
 the contacts the clean-up found (so the two columns count the same frames):
 - text: the model from the first text of `--clips` test clips (seeded choice), their lengths;
 - music: the model from the music of up to `--clips` test clips with music;
-- real: those test clips' own motion (the clean-up should change real feet very little).
+- real: those test clips' own motion (the clean-up should change real feet very little);
+- walks and runs: up to `--clips` test clips of walking and running kinds, generated from
+  their first text and as they are, for the skating ratio on the same kinds of motion.
 
 Figures: the foot-skating ratio of GMD (`metrics.skating_ratio`: judged on the joints
 alone, whatever contacts any detector found; every step of every clip pooled), foot
@@ -31,6 +33,7 @@ from ude_core.post.cleanup import clean_motion
 from ude_core.motion.contacts import CONTACT_JOINTS, spans
 
 LEG_JOINTS = (1, 2, 4, 5, 7, 8, 10, 11)
+LOCOMOTION = {"walk", "run", "dash", "walk-back", "walk-left", "walk-right", "walk-turn-left", "walk-turn-right"}
 OTHER_JOINTS = [j for j in range(24) if j not in LEG_JOINTS]
 
 
@@ -110,14 +113,20 @@ def main() -> int:
     text = [c for c in test if not c.has_audio and c.texts]
     text = [text[i] for i in sorted(rng.choice(len(text), min(a.clips, len(text)), replace=False))]
     music = [c for c in test if c.has_audio][:a.clips]
+    steps = [c for c in test if not c.has_audio and c.texts and c.tags.get("content") in LOCOMOTION][:a.clips]
     pipe = _DatasetMusicPipeline(load_bundle(Path(a.model) if a.model else default_model_dir()))
     raw_opts = dict(cleanup=False)
 
-    rows = {"text": [], "music": [], "real": []}
+    rows = {"text": [], "music": [], "real": [], "steps": [], "real steps": []}
     for i, c in enumerate(text):
         seg = Segment("text", prompt=c.texts[0], seconds=c.length / 20)
         (m,) = pipe.generate([seg], Options(seed=a.seed + i, **raw_opts))
         rows["text"].append(compare(m))
+    for i, c in enumerate(steps):
+        seg = Segment("text", prompt=c.texts[0], seconds=c.length / 20)
+        (m,) = pipe.generate([seg], Options(seed=a.seed + 200003 + i, **raw_opts))
+        rows["steps"].append(compare(m))
+        rows["real steps"].append(compare(dataset_motion(ds, c)))
     for i, c in enumerate(music):
         key = MUSIC_PREFIX + c.name
         pipe.music[key] = ds.clip_audio(c)
@@ -128,6 +137,9 @@ def main() -> int:
         rows["real"].append(compare(dataset_motion(ds, c)))
     results = {"generated from text": summary(rows["text"]), "generated from music": summary(rows["music"]),
                "real test clips": summary(rows["real"])}
+    if steps:
+        results["generated walks and runs"] = summary(rows["steps"])
+        results["real walks and runs"] = summary(rows["real steps"])
     print(table(results), end="")
     if a.json:
         Path(a.json).write_text(json.dumps(results, indent=1))
