@@ -1,11 +1,14 @@
 """Foot contacts: which part of which foot is planted on the floor, frame by frame.
 
 Four columns, CONTACT_NAMES: the heel (SMPL's ankle joint) and the toe (SMPL's "foot"
-joint, the ball of the foot) of each foot. A joint is in contact while it is near the
-floor and nearly still. Two thresholds each for height and speed (hysteresis) keep the
-state from flickering when a foot hovers at the limit, and spans or gaps shorter than a
-tenth of a second are dropped, so the result reads like an animator's contact keys.
-Speeds are per second and durations in seconds, so any frame rate gives the same spans.
+joint, the ball of the foot) of each foot. A joint is in contact while it is near the floor
+and slow for the body it carries: the speed limits grow with the body's own speed, because
+a decoded foot often glides while it bears the weight of a travelling body; a joint
+touching the floor counts unless it is plainly the swinging foot; a heel's contact ends as
+it lifts. Two thresholds each for height and speed (hysteresis) keep the state from
+flickering when a foot hovers at the limit, and spans or gaps shorter than a tenth of a
+second are dropped, so the result reads like an animator's contact keys. Speeds are per
+second and durations in seconds, so any frame rate gives the same spans.
 
 The floor is y = 0. Heights are measured from each joint's own resting height: the ankle
 joint sits above the sole (SMPL's mean foot: 6 cm with the toe on the floor).
@@ -37,7 +40,8 @@ class ContactConfig:
     # (and gets locked), while a foot at rest needs the plain limits above.
     body_on: float = 0.35
     body_off: float = 0.5
-    # A joint touching the floor bears weight even while a decoded foot glides over it ...
+    # A joint touching the floor bears weight even while a decoded foot glides over it,
+    # unless it is plainly the swinging foot (more than twice as fast as the other one)
     touch_height: float = 0.015
     touch_speed: float = 1.5
     lift_off: float = 0.02  # metres: a heel's contact ends when it rises this far above its lowest point in it
@@ -115,8 +119,7 @@ def detect_contacts(joints, fps: float, skeleton: Skeleton | None = None,
     height = pos[..., 1] - floor - rest_heights(skeleton)
     speed = joint_speeds(pos, fps)
     body = body_speed(j, fps)[:, None]
-    # ... unless it is plainly the swinging one: much faster than the other foot
-    swinging = speed > 2.0 * speed[:, list(CONTACT_MIRROR)] + 0.2
+    swinging = speed > 2.0 * speed[:, list(CONTACT_MIRROR)] + 0.2  # than the other foot's joint
     touch = (height < cfg.touch_height) & (speed < cfg.touch_speed) & ~swinging
     on = ((height < cfg.height_on) & (speed < cfg.speed_on + cfg.body_on * body)) | touch
     stay = ((height < cfg.height_off) & (speed < cfg.speed_off + cfg.body_off * body)) | touch

@@ -6,15 +6,18 @@
 2. finds the contacts (contacts.detect_contacts), unless they are given;
 3. gives every contact span one fixed target: the heel (ankle joint) at its mean place over
    the span, lowered until the foot touches the floor; the toe at its mean place, on the
-   floor. Where heel and toe spans overlap the later target is moved onto the sphere of
-   foot length around the earlier one, so both can hold at once;
+   floor (either within `touch` of it, where a real planted foot stands). Where heel and
+   toe spans overlap the later target is moved onto the sphere of foot length around the
+   earlier one, so both can hold at once;
 4. per frame, the ankle goes to its heel target, or where the toe target puts it when only
    the toe is down (the foot keeps its generated orientation and pivots about the toe),
    blended in and out over `blend` seconds with a smoothstep; a foot that would go under
-   the floor is lifted onto it;
+   the floor is lifted onto it, and a stepping foot's toe clears the floor through its
+   swing (`swing_clearance`);
 5. where a locked leg could not reach, the pelvis moves just enough (smoothed): over the
    floor only as far as a leg crouched by `max_drop` still could not reach (a generated
-   body gliding over feet that stand still is held back), then down;
+   body gliding over feet that stand still is held back), then down; a swinging foot
+   follows the pelvis over the floor, not down;
 6. each leg is solved with an analytic two-bone IK (hip, knee, ankle): bone lengths are
    kept, the knee bends in the plane it bent in before, and near full stretch the reach is
    softened relative to the generated leg, so the knee never snaps straight. With heel and
