@@ -1,4 +1,3 @@
-import json
 import math
 from collections import Counter
 from pathlib import Path
@@ -8,6 +7,7 @@ from hypothesis import given, settings, strategies as st
 
 from ude_core.errors import UDEError
 from ude_core.inference.job import MAX_SECONDS, MAX_SEGMENTS, Job, Options, Segment, load_job_file, parse_job_text
+from test_fuzz import toml_value  # the fuzzers share one TOML writer
 
 
 def test_single_job_at_top_level(tmp_path):
@@ -84,22 +84,8 @@ def test_missing_and_binary_job_files(tmp_path):
 
 # --- fuzzing: any text either parses into well-formed jobs or gives a one-line UDEError ---
 
-def _toml_value(v) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, int):
-        return str(v)
-    if isinstance(v, float):
-        return "nan" if math.isnan(v) else ("inf" if v > 0 else "-inf") if math.isinf(v) else repr(v)
-    if isinstance(v, str):
-        return json.dumps(v, ensure_ascii=False)  # JSON's escapes are TOML's (a raw DEL is not: a TOML error)
-    if isinstance(v, list):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    return "{" + ", ".join(f"{_toml_value(k)} = {_toml_value(x)}" for k, x in v.items()) + "}"
-
-
 def _toml_table(header: str, table: dict) -> str:
-    return "".join([f"{header}\n"] + [f"{_toml_value(k)} = {_toml_value(v)}\n" for k, v in table.items()])
+    return "".join([f"{header}\n"] + [f"{toml_value(k)} = {toml_value(v)}\n" for k, v in table.items()])
 
 
 _scalar = st.one_of(st.booleans(), st.integers(-2 ** 70, 2 ** 70), st.floats(allow_nan=True, allow_infinity=True),
