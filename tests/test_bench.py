@@ -109,6 +109,10 @@ def test_quick_bench_measures_every_figure(quick):
         assert m["audio_30s_vq_matches_reference"]["tokens_identical"]
         assert m["text_8s_vq_matches_reference"]["max_pose_difference"] < 1e-5
     assert quick["audio_features"]["per_minute"] > 0
+    s = quick["startup"]  # whole processes, beside `import torch` in the same run
+    assert "error" not in s, s
+    assert 0 < s["import_torch"] < s["generate_text_8s"] and s["generate_audio_30s"] > s["import_torch"]
+    assert s["generate_text_8s_over_torch"] == round(s["generate_text_8s"] / s["import_torch"], 2)
     assert quick["published_reference"]["audio_30s_vq"] == 57.0
     met = {t["target"]: t["met"] for t in quick["targets"]}
     assert met["default: reference and fast paths give the same tokens"] is True

@@ -64,7 +64,8 @@ def test_minilm_shapes_and_mask(minilm):
 
 def test_minilm_is_frozen_and_deterministic(minilm):
     assert not minilm.model.training
-    assert not any(p.requires_grad for p in minilm.model.parameters())
+    tensors = [*minilm.model.parameters(), *minilm.model.buffers()]
+    assert tensors and not any(p.requires_grad for p in tensors)
     a, ma = minilm.encode([WALK])
     b, mb = minilm([WALK])
     assert not a.requires_grad
@@ -270,3 +271,24 @@ def test_clip_file_errors(tmp_path, offline):
     save_file({"embeddings.word_embeddings.weight": torch.zeros(4, 4)}, str(other))
     with pytest.raises(UDEError, match="not a CLIP ViT-B/32 checkpoint"):
         T.ClipTextEncoder(other)
+
+
+def test_minilm_equals_transformers_bert(minilm):
+    """Our BERT and tokenizer against transformers' BertModel and AutoTokenizer: the same
+    word pieces, and hidden states equal within float rounding, on a padded batch."""
+    import torch
+    from transformers import AutoModel, AutoTokenizer
+
+    path = str(T.minilm_model_dir())
+    tokenizer = AutoTokenizer.from_pretrained(path, local_files_only=True)
+    model = AutoModel.from_pretrained(path, local_files_only=True).eval()
+    prompts = [WALK, KICK, "an old man waves with his LEFT hand!", "jump", "Ünïcödé 漢字 🙂 tabs\tand  spaces",
+               "swings the right leg up, then bends forward at the waist and bows, slowly " * 6]
+    batch = tokenizer(prompts, padding="longest", truncation=True, max_length=77, return_tensors="pt")
+    with torch.no_grad():
+        want = model(**batch).last_hidden_state
+    with pytest.warns(T.PromptTruncatedWarning):
+        hidden, mask = minilm.encode(prompts)
+    assert torch.equal(mask, batch["attention_mask"].bool())
+    assert hidden.shape == want.shape == (len(prompts), 77, 384)
+    assert torch.allclose(hidden[mask], want[mask], atol=2e-5, rtol=0)

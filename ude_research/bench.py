@@ -303,6 +303,35 @@ def bench_features(seconds: float, tmp: Path) -> dict:
             "frames": int(feats.shape[0])}
 
 
+def bench_startup(model: Path | None, song: Path, seconds: float = 30.0, repeat: int = 3) -> dict:
+    """Whole-process wall time of what a user runs, next to a bare `import torch` measured
+    in the same run (the floor: everything above it is start-up of ours). Best of `repeat`."""
+    model_args = ["--model", str(model)] if model else []
+    commands = {
+        "import_torch": [sys.executable, "-c", "import torch"],
+        "generate_text_8s": [sys.executable, "-m", "ude_core.cli", "generate", "--text", "a person walks forward",
+                             "--seconds", "8", *model_args],
+        "generate_audio_30s": [sys.executable, "-m", "ude_core.cli", "generate", "--audio", str(song),
+                               "--start", "0", "--end", f"{seconds:g}", *model_args],
+    }
+    out = {}
+    with tempfile.TemporaryDirectory(prefix="ude-startup-") as tmp:
+        for name, cmd in commands.items():
+            best = None
+            for i in range(repeat):
+                full = cmd + (["--out", str(Path(tmp) / f"{name}-{i}.npz")] if "generate" in cmd else [])
+                t = time.perf_counter()
+                done = subprocess.run(full, capture_output=True, text=True, timeout=600, cwd=tmp)
+                took = time.perf_counter() - t
+                if done.returncode != 0:
+                    return {"error": f"{name}: {(done.stderr.strip().splitlines() or ['failed'])[-1][:300]}"}
+                best = took if best is None else min(best, took)
+            out[name] = round(best, 3)
+    for name in ("generate_text_8s", "generate_audio_30s"):
+        out[f"{name}_over_torch"] = round(out[name] / out["import_torch"], 2)
+    return out
+
+
 def _child(code: str, timeout: float) -> dict:
     """Run `code` in a fresh interpreter; it prints one JSON line last."""
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(Path(__file__).resolve().parent.parent)]
@@ -353,6 +382,11 @@ def _targets(res: dict) -> list[dict]:
         rows.insert(3, (f"default: 30 s audio->motion, VQ, the model's defaults (window hop {d['model_audio_hop']}, "
                         "beat sync)",
                         d["audio_30s_vq_model_hop"], "<=", 3.0))
+    s = res.get("startup", {})
+    if "generate_text_8s_over_torch" in s:
+        rows += [("start-up: `ude generate --text`, 8 s, over `import torch`", s["generate_text_8s_over_torch"], "<=", 1.6),
+                 ("start-up: `ude generate --audio`, 30 s, over `import torch`", s["generate_audio_30s_over_torch"],
+                  "<=", 2.5)]
     b = res.get("blender", {})
     if "keys_write" in b:
         rows.append((f"keys for {b['frames']} frames x 24 bones", b["keys_write"], "<=", 0.5))
@@ -387,6 +421,15 @@ def run(opts: BenchOptions, say=print) -> dict:
             say(f"{name} ({note})")
             res["models"][name] = dict(bench_model(pipe, opts, song30, say), description=note)
         del pipes, warm
+        if opts.quick:
+            from ude_core.models.bundle import init_bundle
+
+            startup_model = init_bundle(tmp / "startup-tiny", tiny_config("default"))
+        else:
+            startup_model = Path(opts.model) if opts.model else None
+        res["startup"] = bench_startup(startup_model, song30, seconds=9.0 if opts.quick else 30.0,
+                                       repeat=1 if opts.quick else 3)
+        say(f"start-up (whole process, best of runs): {res['startup']}")
         res["audio_features"] = bench_features(10.0 if opts.quick else 60.0, tmp)
         say(f"audio features: {res['audio_features']['per_minute']:.2f} s per minute of music")
 

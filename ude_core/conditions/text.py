@@ -117,7 +117,12 @@ def minilm_model_dir() -> Path:
 
 
 class MiniLMEncoder(TextEncoder):
-    """all-MiniLM-L6-v2's last hidden states, one 384-vector per word piece."""
+    """all-MiniLM-L6-v2's last hidden states, one 384-vector per word piece.
+
+    The network is `bert.Bert` (plain torch) and the word pieces come from the model's own
+    tokenizer.json through the `tokenizers` package: the same ids and hidden states as
+    transformers' BertModel, within float rounding, at a fraction of its start-up.
+    """
 
     id = MINILM_ID
     dim = 384
@@ -130,23 +135,25 @@ class MiniLMEncoder(TextEncoder):
         path = Path(model_dir) if model_dir is not None else minilm_model_dir()
         if not path.is_dir():
             raise UDEError(f"MiniLM model folder not found: {path}")
-        from transformers import AutoModel, AutoTokenizer
-        from transformers.utils import logging as hf_logging
+        from tokenizers import Tokenizer
 
-        verbosity, bars = hf_logging.get_verbosity(), hf_logging.is_progress_bar_enabled()
-        hf_logging.set_verbosity_error()  # no "some weights unused" chatter for a local load
-        hf_logging.disable_progress_bar()
+        from .bert import load_bert
+
         try:
-            # A local folder with local_files_only never reaches the network.
-            self.tokenizer = AutoTokenizer.from_pretrained(str(path), local_files_only=True)
-            self.model = AutoModel.from_pretrained(str(path), local_files_only=True)
+            # two tokenizers: one counts a prompt's pieces, the other cuts and pads the batch
+            self.counter = Tokenizer.from_file(str(path / "tokenizer.json"))
+            self.tokenizer = Tokenizer.from_file(str(path / "tokenizer.json"))
+            self.model = load_bert(path)
+        except UDEError:
+            raise
         except Exception as e:
             raise UDEError(f"cannot load MiniLM text encoder from {path}: "
                            f"{' '.join(str(e).split())[:200]}") from None
-        finally:
-            hf_logging.set_verbosity(verbosity)
-            if bars:
-                hf_logging.enable_progress_bar()
+        self.counter.no_truncation()
+        self.counter.no_padding()
+        self.tokenizer.enable_truncation(self.max_tokens)
+        pad = self.tokenizer.token_to_id("[PAD]")
+        self.tokenizer.enable_padding(pad_id=0 if pad is None else pad, pad_token="[PAD]")
         self._freeze()
 
     def _modules(self):
@@ -156,16 +163,15 @@ class MiniLMEncoder(TextEncoder):
         import torch
 
         texts = clean_prompts(texts)
-        for text in texts:
-            count = len(self.tokenizer(text, verbose=False)["input_ids"])
-            if count > self.max_tokens:
-                self._warn_truncated(text, count)
-        batch = self.tokenizer(texts, padding="longest", truncation=True,
-                               max_length=self.max_tokens, return_tensors="pt")
-        batch = {k: v.to(self.device) for k, v in batch.items()}
+        for text, pieces in zip(texts, self.counter.encode_batch(texts)):
+            if len(pieces.ids) > self.max_tokens:
+                self._warn_truncated(text, len(pieces.ids))
+        batch = self.tokenizer.encode_batch(texts)
+        ids = torch.tensor([b.ids for b in batch], dtype=torch.long, device=self.device)
+        mask = torch.tensor([b.attention_mask for b in batch], dtype=torch.bool, device=self.device)
         with torch.no_grad():
-            hidden = self.model(**batch).last_hidden_state
-        return hidden.float(), batch["attention_mask"].bool()
+            hidden = self.model(ids, mask)
+        return hidden.float(), mask
 
 
 # --- CLIP ViT-B/32 text tower (the paper's) -----------------------------------------------
