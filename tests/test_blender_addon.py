@@ -395,3 +395,26 @@ def test_panels_draw_with_every_state(fake):
     assert {"ude.generate", "ude.cancel", "ude.segment_add", "ude.detect_mapping", "ude.save_preset",
             "ude.install_dependencies"} <= set(log)
     status().running = False
+
+
+def test_the_model_loads_in_the_background_once_and_generate_finds_it(fake, monkeypatch):
+    import threading
+
+    from ude_blender import ops
+    from ude_blender.pure import engine
+
+    loads, release = [], threading.Event()
+
+    def slow_load(model_dir=None):  # stands in for seconds of torch and model loading
+        loads.append(model_dir)
+        release.wait(10)
+        return fake
+
+    monkeypatch.setattr(engine, "load_pipeline", slow_load)
+    engine.forget_pipelines()
+    monkeypatch.setattr(ops.SESSION, "preload", None)
+    task = ops.preload("")
+    assert ops.preload("") is task and task.thread.is_alive()  # started once, off the main thread
+    release.set()
+    assert [m.kind for m in task.wait(10)] == ["done"] and loads == [None]
+    assert engine.pipeline(None) is fake and loads == [None]  # Generate reuses it: no second load

@@ -142,12 +142,22 @@ class Session:
     request: ap.Request | None = None
     stopping: Task | None = None  # a cancelled task whose thread has not ended yet
     closed: bool = False  # the file was closed while generating: say so once it is loaded
+    preload: Task | None = None  # the engine and model, loading since the panel first showed
 
     def busy(self) -> bool:
         return self.task is not None
 
 
 SESSION = Session()
+
+
+def preload(model_dir: str = "") -> Task:
+    """Load the engine and the model off the main thread the first time the panel shows,
+    so the first Generate does not wait seconds for it (engine.pipeline keeps it). A
+    failure is left for Generate to report, with its own words, when the user asks."""
+    if SESSION.preload is None:
+        SESSION.preload = Task(lambda progress, cancelled: engine.pipeline(model_dir or None), "UDE preload").start()
+    return SESSION.preload
 
 
 def _status():
@@ -553,6 +563,7 @@ def register():
 
 def unregister():
     cancel()
+    SESSION.preload = None  # a load still running ends by itself; a new session starts anew
     if bpy.app.timers.is_registered(_drain):
         bpy.app.timers.unregister(_drain)
     if _on_load_pre in bpy.app.handlers.load_pre:

@@ -6,7 +6,7 @@ import textwrap
 
 import bpy
 
-from . import sequencer
+from . import ops, prefs, sequencer
 
 
 class UDE_UL_segments(bpy.types.UIList):
@@ -45,6 +45,8 @@ class UDE_PT_main(bpy.types.Panel):
     bl_label = "UDE Motion"
 
     def draw(self, context):
+        p = prefs.get(context)
+        ops.preload(bpy.path.abspath(p.model_dir) if p and p.model_dir else "")
         layout = self.layout
         s = context.scene.ude
         status = context.window_manager.ude_status
