@@ -18,11 +18,11 @@ class UDEError(Exception):
     """A problem with the user's input, reported as one line."""
 
 
-def unknown_keys(where: str, keys) -> UDEError:
+def unknown_keys(where: str, keys, hint: str = "") -> UDEError:
     """The error for keys a file may not hold, on one line whatever the keys contain
     (TOML and JSON keys may hold a newline: those are shown quoted)."""
-    shown = ", ".join(k if str(k).isprintable() else repr(k) for k in sorted(map(str, keys)))
-    return UDEError(f"{where}: unknown key(s) {shown}")
+    shown = ", ".join(k if k.isprintable() else repr(k) for k in sorted(map(str, keys)))
+    return UDEError(f"{where}: unknown key(s) {shown}" + (f" ({hint})" if hint else ""))
 
 
 class UDEWarning(UserWarning):

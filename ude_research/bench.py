@@ -321,7 +321,10 @@ def bench_startup(model: Path | None, song: Path, seconds: float = 30.0, repeat:
             for i in range(repeat):
                 full = cmd + (["--out", str(Path(tmp) / f"{name}-{i}.npz")] if "generate" in cmd else [])
                 t = time.perf_counter()
-                done = subprocess.run(full, capture_output=True, text=True, timeout=600, cwd=tmp)
+                try:
+                    done = subprocess.run(full, capture_output=True, text=True, timeout=600, cwd=tmp)
+                except subprocess.TimeoutExpired:
+                    return {"error": f"{name}: took over 600 s"}
                 took = time.perf_counter() - t
                 if done.returncode != 0:
                     return {"error": f"{name}: {(done.stderr.strip().splitlines() or ['failed'])[-1][:300]}"}

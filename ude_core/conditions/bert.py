@@ -122,7 +122,7 @@ def load_bert(folder: str | Path) -> Bert:
         ours = _our_name(name)
         if ours is not None:
             state[ours] = tensor.float()
-    wanted = {f"{m}.{p}" for m in ("word", "position", "token_type") for p in ("weight",)} | {"norm.weight", "norm.bias"}
+    wanted = {"word.weight", "position.weight", "token_type.weight", "norm.weight", "norm.bias"}
     wanted |= {f"layers.{i}.{m}.{p}" for i in range(cfg.num_hidden_layers) for m in _LAYER_NAMES.values()
                for p in ("weight", "bias")}
     missing = sorted(wanted - set(state))

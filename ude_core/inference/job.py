@@ -174,8 +174,7 @@ def parse_job_text(text: str, base: Path, name: str = "job") -> list[Job]:
     if raw_jobs is None:
         raw_jobs = [{k: v for k, v in doc.items() if k not in _OPTION_KEYS}]
     elif stray := set(doc) - _OPTION_KEYS - {"jobs"}:  # beside [[jobs]], only defaults of the options
-        e = unknown_keys(name, stray)
-        raise UDEError(f"{e} (beside [[jobs]] only sampling options may stand; put the rest in each job)")
+        raise unknown_keys(name, stray, "beside [[jobs]] only sampling options may stand; put the rest in each job")
     if not isinstance(raw_jobs, list) or not raw_jobs:
         raise UDEError(f"{name}: 'jobs' must be a non-empty list of tables")
     defaults = _options(doc, Options(), name)

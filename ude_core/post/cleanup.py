@@ -234,7 +234,7 @@ def _foot_targets(j: np.ndarray, contacts: np.ndarray, foot: int, foot_length: f
     return heel_t, toe_t
 
 
-def swing_clearance(down: np.ndarray, toe: np.ndarray, fps: float, cfg: "CleanupConfig") -> np.ndarray:
+def swing_clearance(down: np.ndarray, toe: np.ndarray, fps: float, cfg: CleanupConfig) -> np.ndarray:
     """(T,) the least height of the toe while a foot swings from one contact to its next:
     h * sin(pi * phase) over the swing, so it leaves and lands on the floor, with h the
     fraction `cfg.clearance` of the toe's travel over the floor in that swing (real gait:

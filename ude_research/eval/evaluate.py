@@ -161,7 +161,7 @@ def evaluate(opts: EvalOptions, text_encoder=None) -> dict:
     """Run the protocol (module docstring) and return the JSON document as a dict."""
     from ude_core.models.bundle import load_bundle
     from ude_research.data.dataset import MotionDataset, SPLITS
-    from ude_research.eval.retrieval_model import dataset_joints
+    from ude_research.eval.retrieval_model import dataset_motion
     from ude_core.inference.pipeline import default_model_dir
     from ude_core.conditions.text import MINILM_ID, load_text_encoder
 
@@ -197,15 +197,18 @@ def evaluate(opts: EvalOptions, text_encoder=None) -> dict:
     evaluator, ev_info = _load_evaluator(opts, ds, model_dir, text_encoder, notes)
 
     _say(f"ground truth: {len(text)} text clips, {len(music)} music clips")
-    gt_text = [metrics.canonical_joints(dataset_joints(ds, c)) for c in text]
-    gt_music = [metrics.canonical_joints(dataset_joints(ds, c)) for c in music]
+    real_text_motions = [dataset_motion(ds, c) for c in text]  # decoded once: metrics and feet
+    real_music_motions = [dataset_motion(ds, c) for c in music]
+    gt_text = [metrics.canonical_joints(m.joints().astype(np.float64)) for m in real_text_motions]
+    gt_music = [metrics.canonical_joints(m.joints().astype(np.float64)) for m in real_music_motions]
     real_text = _kinetic_geometric(gt_text) if text else None
     real_music = _kinetic_geometric(gt_music) if music else None
     beats = [_music_beats(ds, c) for c in music]
 
     # the model, then the baselines -------------------------------------------------------
     gen_text, gen_music, feet = _generate(pipe, ds, text, music, opts)
-    feet["ground_truth"] = {"text": [_real_feet(ds, c) for c in text], "music": [_real_feet(ds, c) for c in music]}
+    feet["ground_truth"] = {"text": [_real_feet(m) for m in real_text_motions],
+                            "music": [_real_feet(m) for m in real_music_motions]}
 
     # nearest neighbour by text ---------------------------------------------------------
     nn_text, nn_music_idx, nn_music = _nearest_neighbours(ds, text, music, text_encoder, notes)
@@ -341,13 +344,10 @@ def _feet(raw, cleanup: bool) -> tuple:
     return motion, row
 
 
-def _real_feet(ds, clip) -> dict:
-    """The same figures for a real clip: its own motion, and the clean-up's of it."""
+def _real_feet(real) -> dict:
+    """The same figures for a real clip's motion, and for the clean-up's of it."""
     from ude_core.post.cleanup import clean_motion
 
-    from ude_research.eval.retrieval_model import dataset_motion
-
-    real = dataset_motion(ds, clip)
     row = metrics.foot_metrics(real.joints(), FPS)
     row["skating_raw"] = metrics.skating_ratio(real.joints(), FPS)
     row["skating_clean"] = metrics.skating_ratio(clean_motion(real).joints(), FPS)
