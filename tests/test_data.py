@@ -11,7 +11,7 @@ from ude_research.data import build as D
 from ude_research.data import convert, sources, splits
 from ude_research.data import texts as TX
 from ude_core.errors import UDEError
-from ude_core.motion.motion import Motion
+from ude_core.motion.motion import Motion, swap_left_right
 
 SET1_CONTENTS = ("walk run dash walk-back walk-left walk-right bow bye guide byebye respond call punch kick "
                  "slash dance-long dance-short").split()
@@ -270,8 +270,10 @@ def test_build_mirror_swaps_sides(built):
     ds = MotionDataset.load(built[0])
     names = {c.name: c for c in ds.clips}
     orig, mirror = names["bandai2_wave-left-hand_normal_001"], names["bandai2_wave-left-hand_normal_001_mirror"]
-    assert all(re.search(r"\bleft\b", t) and not re.search(r"\bright\b", t) for t in orig.texts)
-    assert all(re.search(r"\bright\b", t) and not re.search(r"\bleft\b", t) for t in mirror.texts)
+    assert not any(re.search(r"\bright\b", t) for t in orig.texts)
+    assert not any(re.search(r"\bleft\b", t) for t in mirror.texts)
+    assert sum(bool(re.search(r"\bleft\b", t)) for t in orig.texts) >= len(orig.texts) // 2
+    assert [swap_left_right(t) for t in orig.texts] == mirror.texts
     assert mirror.tags["content"] == "wave-right-hand" and orig.tags["content"] == "wave-left-hand"
     cmu = names["cmu_16_01_mirror"]
     assert any("veers right" in t for t in cmu.texts)
@@ -289,6 +291,39 @@ def test_build_music_pairs(built):
         assert ds.clip_audio(c).shape == (c.length * AUDIO_PER_FRAME, 438)
         assert c.tags["paired_from"] in {x.name for x in ds.clips}
     assert {"dance", "rhythmic"} & set(report["music"]["by_kind"])
+
+
+def test_texts_come_from_labels_kinds_and_the_motion(built):
+    from ude_research.data.dataset import MotionDataset
+
+    ds = MotionDataset.load(built[0])
+    walk = next(c for c in ds.clips if c.name == "bandai1_walk_old_001")
+    assert len(walk.texts) >= 12  # label templates, natural phrasings, the motion's own
+    assert any(w in t for t in walk.texts for w in ("old", "elderly", "aged"))
+    cmu = next(c for c in ds.clips if c.name == "cmu_16_01")
+    assert len(cmu.texts) >= 4  # CMU's description and sentences from the motion
+
+
+def test_ude_data_texts_rewrites_the_texts_in_place(built, tmp_path):
+    import shutil
+
+    from ude_research.data.describe import retext_dataset
+    from ude_research.data.dataset import MotionDataset
+
+    copy = tmp_path / "ds"
+    shutil.copytree(built[0], copy)
+    meta = json.loads((copy / "clips.json").read_text())
+    for c in meta["clips"]:
+        c["texts"] = ["stale"]
+    (copy / "clips.json").write_text(json.dumps(meta))
+    counts = retext_dataset(copy, seed=0, log=lambda *_: None)
+    ds, fresh = MotionDataset.load(copy), MotionDataset.load(built[0])
+    assert counts["changed"] == len(ds.clips)
+    assert all(c.texts != ["stale"] for c in ds.clips)
+    same = sum(a.texts == b.texts for a, b in zip(ds.clips, fresh.clips))
+    assert same >= 0.8 * len(ds.clips)  # as the build wrote them (decoded motion may cross a threshold)
+    music = next(c for c in ds.clips if c.has_audio)
+    assert music.texts == next(c for c in ds.clips if c.name == music.tags["paired_from"]).texts
 
 
 def test_rebuild_keeps_existing_split(built, tree, tmp_path):

@@ -398,3 +398,37 @@ def test_vq_fine_tune_keeps_the_codebook_and_the_statistics(trained, data, confi
     want, got = load_bundle(out).stats, load_bundle(tmp_path / "ft").stats
     for k in ("motion_mean", "motion_std"):
         torch.testing.assert_close(got[k], want[k], atol=0, rtol=0)
+
+
+def test_utt_with_retrieval_music_prompts_and_beats_ships_its_index(trained, data, minilm, tmp_path):
+    """The UTT's additions fine-tune from a plain bundle, the retrieval index lands in the
+    bundle's stats (and survives a later DMD stage), and the bundle generates with them."""
+    import soundfile as sf
+
+    from ude_core.conditions.retrieval import RetrievalIndex
+    from ude_core.inference.job import Segment
+    from ude_core.inference.pipeline import UDEPipeline
+
+    out, _ = trained
+    cfg = tiny_config()
+    cfg = dataclasses.replace(cfg, utt=dataclasses.replace(cfg.utt, retrieval=2, retrieval_tokens=8, audio_prompt=True,
+                                                           aligned_audio=True, beat_features=True))
+    ft = tmp_path / "ft"
+    shutil.copytree(out, ft, ignore=shutil.ignore_patterns("utt*", "mate*", "train", "config.json"))
+    (ft / "config.json").write_text(json.dumps({"format": "ude-bundle", "format_version": 1, "config": cfg.to_dict()}))
+    T.train(opts("utt", data, ft, init=str(out), steps=4, audio_ratio=0.5, adv=False, text_encoder=minilm))
+    T.train(opts("dmd", data, ft, steps=2))
+    bundle = load_bundle(ft)
+    index = RetrievalIndex.from_stats(bundle.stats)
+    ds = MotionDataset.load(data)
+    plain = [c for c in ds.split("train") if c.texts and not c.has_audio]
+    assert index is not None and len(index.embeddings) == len(plain)
+    assert int(index.lengths.max()) <= 8 and int(index.tokens.max()) < cfg.codebook_size
+    pipe = UDEPipeline(bundle, text_encoder=minilm)
+    (m,) = pipe.text("a person walks forward", seconds=2.0)
+    assert m.num_frames == 40 and np.isfinite(m.poses).all()
+    sr = 22050
+    y = 0.3 * np.sin(2 * np.pi * 440 * np.arange(sr * 3) / sr) * (np.arange(sr * 3) % (sr // 2) < 2000)
+    sf.write(tmp_path / "song.wav", y, sr)
+    (m,) = pipe.generate([Segment("audio", path=str(tmp_path / "song.wav"), prompt="a person walks to the beat")])
+    assert m.num_frames == 60 and np.isfinite(m.poses).all()

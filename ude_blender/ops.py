@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import os
 import traceback
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import bpy
 from bpy.app.handlers import persistent
@@ -61,7 +61,7 @@ def segment_from_item(item, index: int, seq_scene) -> tuple[Segment, float | Non
         if not item.strip:
             raise UDEError(f"{where}: choose a sound strip")
         seg, frame = sequencer.strip_segment(seq_scene, item.strip)
-        return seg.validate(where), frame, item.strip
+        return replace(seg, prompt=item.audio_prompt.strip()).validate(where), frame, item.strip
     if not item.filepath:
         raise UDEError(f"{where}: choose a sound file")
     path = bpy.path.abspath(item.filepath)
@@ -69,8 +69,8 @@ def segment_from_item(item, index: int, seq_scene) -> tuple[Segment, float | Non
         raise UDEError(f"{where}: {item.filepath} is relative to the .blend file, which is not saved yet")
     if not os.path.isfile(path):
         raise UDEError(f"{where}: file {path} not found")
-    seg = Segment("audio", path=os.path.normpath(path), start=float(item.start) or None,
-                  end=float(item.end) or None)
+    seg = Segment("audio", prompt=item.audio_prompt.strip(), path=os.path.normpath(path),
+                  start=float(item.start) or None, end=float(item.end) or None)
     return seg.validate(where), None, os.path.basename(path)
 
 
@@ -87,7 +87,8 @@ def build_request(context) -> ap.Request:
         anchors.append(anchor)
         labels.append(label)
     options = Options(seed=s.seed, samples=s.variations, decoder=s.decoder, steps=s.steps,
-                      cleanup=s.cleanup, beat_sync=s.beat_sync, beat_accent=s.beat_accent).validate()
+                      cleanup=s.cleanup, beat_sync=s.beat_sync, beat_accent=s.beat_accent,
+                      prompt_weight=s.prompt_weight).validate()
     p = prefs.get(context)
     target = s.target
     mapping = None

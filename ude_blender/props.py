@@ -28,6 +28,9 @@ class UDE_PG_segment(bpy.types.PropertyGroup):
     filepath: StringProperty(name="File", subtype="FILE_PATH")
     start: FloatProperty(name="Start", description="Seconds into the file", default=0.0, min=0.0)
     end: FloatProperty(name="End", description="Seconds into the file (0: to its end)", default=0.0, min=0.0)
+    audio_prompt: StringProperty(name="Prompt", default="",
+                                 description="Optional: steer the music's motion, e.g. 'a robot dances stiffly' "
+                                             "or 'walks to the beat' (empty: the music alone, a dance)")
 
 
 class UDE_PG_bone(bpy.types.PropertyGroup):
@@ -78,6 +81,9 @@ class UDE_PG_scene(bpy.types.PropertyGroup):
     beat_accent: FloatProperty(name="Beat Accent", default=0.3, min=0.0, max=0.6, subtype="FACTOR",
                                description="With Beat Sync: how much the motion eases into each beat "
                                            "(0: not at all)")
+    prompt_weight: FloatProperty(name="Prompt Weight", default=1.0, min=0.0, max=3.0,
+                                 description="How strongly a music segment's prompt steers its motion "
+                                             "(0: not at all, 1: as trained)")
     scale_root: BoolProperty(name="Scale Root Motion", default=True,
                              description="Scale root motion to the rig's leg length, so feet do not slide")
     nla: BoolProperty(name="NLA Strip per Segment",

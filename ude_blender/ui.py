@@ -88,6 +88,7 @@ class UDE_PT_main(bpy.types.Panel):
                     row = box.row(align=True)
                     row.prop(item, "start")
                     row.prop(item, "end")
+                box.prop(item, "audio_prompt", icon="FONT_DATA")
 
         col = layout.column(align=True)
         row = col.row(align=True)
@@ -133,6 +134,7 @@ class UDE_PT_output(bpy.types.Panel):
         row = col.row()
         row.active = s.beat_sync
         row.prop(s, "beat_accent")
+        col.prop(s, "prompt_weight")
         scene = context.scene
         n = len(sequencer.sound_strips(getattr(context, "sequencer_scene", None) or scene))
         col.label(text=f"{sequencer.fps_of(scene):g} fps, {n} sound strip(s)")

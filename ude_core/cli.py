@@ -130,13 +130,18 @@ def _write_motions(motions, out: Path) -> list[Path]:
 
 def add_generate_arguments(g) -> None:
     """The options of `ude generate` (also taken by the add-on's headless batch)."""
-    from .inference.job import MAX_BEAT_ACCENT, Options
+    from .inference.job import MAX_BEAT_ACCENT, MAX_PROMPT_WEIGHT, Options
 
     g.add_argument("--text", help="a prompt, e.g. 'a person waves with the left hand'")
     g.add_argument("--seconds", type=float, default=4.0, help="length of the text segment (default 4)")
     g.add_argument("--audio", help="a music file (wav, ogg, flac); after the text segment if both are given")
     g.add_argument("--start", type=float, help="seconds into the audio file to start (default 0)")
     g.add_argument("--end", type=float, help="seconds into the audio file to end (default: its end)")
+    g.add_argument("--audio-prompt", metavar="TEXT",
+                   help="steer the music's motion with a prompt, e.g. 'a robot dances stiffly' or 'walks to the beat'")
+    g.add_argument("--prompt-weight", type=float, metavar="W",
+                   help=f"how strongly --audio-prompt steers, 0 (not at all) to {MAX_PROMPT_WEIGHT:g} "
+                        f"(default {Options.prompt_weight:g})")
     g.add_argument("--job", help="a TOML job file with any list of segments")
     g.add_argument("--seed", type=int, help="random seed (default 0; overrides a job file's)")
     g.add_argument("--samples", type=int, help="number of different motions (default 1)")
@@ -167,7 +172,8 @@ def options_from_args(a, base=None):
     given = {"seed": a.seed, "samples": a.samples, "decoder": a.decoder, "steps": a.steps,
              "temperature": a.temperature, "top_k": a.top_k, "top_p": a.top_p,
              "cleanup": getattr(a, "cleanup", None), "audio_hop": getattr(a, "audio_hop", None),
-             "beat_sync": getattr(a, "beat_sync", None), "beat_accent": getattr(a, "beat_accent", None)}
+             "beat_sync": getattr(a, "beat_sync", None), "beat_accent": getattr(a, "beat_accent", None),
+             "prompt_weight": getattr(a, "prompt_weight", None)}
     return replace(base or Options(), **{k: v for k, v in given.items() if v is not None}).validate()
 
 
@@ -182,8 +188,11 @@ def segments_from_args(a) -> tuple:
     segments = []
     if a.text is not None:
         segments.append(Segment("text", prompt=a.text, seconds=a.seconds))
+    if getattr(a, "audio_prompt", None) is not None and a.audio is None:
+        raise UDEError("--audio-prompt steers a music segment: give --audio too")
     if a.audio is not None:
-        segments.append(Segment("audio", path=os.path.abspath(a.audio), start=a.start, end=a.end))
+        segments.append(Segment("audio", prompt=getattr(a, "audio_prompt", None) or "",
+                                path=os.path.abspath(a.audio), start=a.start, end=a.end))
     if not segments and not a.job:
         raise UDEError("nothing to generate: give --text, --audio or --job")
     return tuple(segments)

@@ -16,6 +16,7 @@ A job file (TOML) is shared by `ude generate --job` and the add-on's headless ba
     path = "song.wav"        # relative to the job file
     start = 10.0
     end = 30.0
+    prompt = "a happy person dances"   # optional: steers the dance (Options.prompt_weight)
 """
 
 from __future__ import annotations
@@ -71,6 +72,7 @@ def check_seconds(seconds, what: str = "seconds") -> float:
 
 
 MAX_BEAT_ACCENT = 0.6  # beyond it the motion all but stops on every beat
+MAX_PROMPT_WEIGHT = 3.0  # beyond it the prompt's vector is far outside what training showed
 
 
 @dataclass(frozen=True)
@@ -88,6 +90,7 @@ class Options:
     audio_hop: int | None = None  # tokens the music window slides per step; None: the model's
     beat_sync: bool = True  # music: the motion takes the music's tempo and lands on its beats (beatsync)
     beat_accent: float = 0.3  # with beat_sync: how much the motion eases into each beat (0: not at all)
+    prompt_weight: float = 1.0  # a music segment's prompt: 0 ignores it, 1 as trained, more insists
 
     def validate(self) -> "Options":
         if self.decoder not in ("vq", "dmd"):
@@ -108,6 +111,8 @@ class Options:
             raise UDEError(f"audio_hop must be between 1 and 40 tokens, got {self.audio_hop}")
         if not (math.isfinite(self.beat_accent) and 0 <= self.beat_accent <= MAX_BEAT_ACCENT):
             raise UDEError(f"beat_accent must be between 0 and {MAX_BEAT_ACCENT}, got {self.beat_accent}")
+        if not (math.isfinite(self.prompt_weight) and 0 <= self.prompt_weight <= MAX_PROMPT_WEIGHT):
+            raise UDEError(f"prompt_weight must be between 0 and {MAX_PROMPT_WEIGHT:g}, got {self.prompt_weight}")
         for name in ("cleanup", "beat_sync"):
             if not isinstance(getattr(self, name), bool):
                 raise UDEError(f"{name} must be true or false, got {getattr(self, name)!r}")
@@ -156,7 +161,7 @@ def _options(raw: dict, defaults: Options, where: str) -> Options:
     kw = {}
     for key in _OPTION_KEYS & set(raw):
         kind = {"decoder": str, "temperature": float, "top_p": float, "cleanup": bool,
-                "beat_sync": bool, "beat_accent": float}.get(key, int)
+                "beat_sync": bool, "beat_accent": float, "prompt_weight": float}.get(key, int)
         kw[key] = _typed(raw[key], kind, f"{where}.{key}")
     try:
         return replace(defaults, **kw).validate()

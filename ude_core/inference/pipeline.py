@@ -16,6 +16,11 @@ a time and predicts h tokens from each, as the first window predicts all of its 
 times fewer MATE encodings, the cost that dominates music. The window then ends at the
 last of its h slots, so the earlier ones hear up to h-1 slots of music ahead of them and
 as much less of the music behind. Music segments are beat-synced afterwards (beatsync).
+
+Where the model has them (config options of the UTT): a prompt's condition also holds the
+tokens of the training clips nearest it (conditions/retrieval.py); a music segment may
+carry a prompt, weighted by `Options.prompt_weight`; each token slot of the music hears the
+beat phase under it (utt.beat_slots).
 """
 
 from __future__ import annotations
@@ -77,6 +82,11 @@ class UDEPipeline:
         # encoded on its own); the same tokens, slower. For `ude bench` and the tests.
         self.recompute = False
         self._last_features = (None, None)  # (file key, features): generating again reuses them
+        from ..conditions.retrieval import RetrievalIndex
+
+        self.retrieval = RetrievalIndex.from_stats(bundle.stats) if self.config.utt.retrieval else None
+        if self.config.utt.retrieval and self.retrieval is None and bundle.has("utt"):
+            raise UDEError(f"model {bundle.path} uses retrieval but its stats.safetensors holds no retrieval index")
         for m in bundle.modules.values():
             m.eval()
 
@@ -119,12 +129,21 @@ class UDEPipeline:
         return value.float()
 
     def _encode_text(self, prompt: str, batch: int):
+        """MATE's (glob, seq, mask) of the prompt for `batch` samples, and the UTT keywords
+        it brings: the retrieved clips' tokens where the model uses retrieval."""
         import torch
+
+        from ..conditions.retrieval import sentence_embedding
 
         hidden, mask = self.text_encoder.encode([prompt])
         with torch.inference_mode():
             glob, seq, mask = self.bundle.mate(hidden.float(), mask, "text")
-        return glob.expand(batch, -1), seq.expand(batch, -1, -1), mask.expand(batch, -1)
+        kw = {}
+        if self.retrieval is not None:
+            entries = self.retrieval.nearest(sentence_embedding(hidden.float(), mask), self.config.utt.retrieval)
+            tokens, rmask = self.retrieval.gather(entries)
+            kw["retrieved"] = (tokens.expand(batch, -1, -1), rmask.expand(batch, -1, -1))
+        return glob.expand(batch, -1), seq.expand(batch, -1, -1), mask.expand(batch, -1), kw
 
     def _raw_audio_features(self, seg: Segment) -> np.ndarray:
         """(N, 438) features of the segment's music, 60 fps, before normalisation."""
@@ -160,7 +179,7 @@ class UDEPipeline:
 
         utt = self.bundle.utt
         n = max(1, round(seg.seconds * self.config.fps / self.config.downsample))
-        glob, seq, mask = self._encode_text(seg.prompt, batch)
+        glob, seq, mask, cond_kw = self._encode_text(seg.prompt, batch)
         z = utt.draw_noise(batch, ctx.generator)
         block, context = utt.cfg.block_size, utt.cfg.block_size // 2
         tail = torch.zeros(batch, 0, dtype=torch.long) if prefix is None else prefix
@@ -171,7 +190,7 @@ class UDEPipeline:
             step = min(n - done, block - tail.shape[1])
             with torch.inference_mode():
                 out = utt.sample(glob, seq, mask, step, prefix=tail, z=z, use_cache=not self.recompute,
-                                 **self._sample_kw(ctx))
+                                 **self._sample_kw(ctx), **cond_kw)
             new.append(out[:, tail.shape[1]:])
             done += step
             tail = out[:, -context:]
@@ -181,7 +200,8 @@ class UDEPipeline:
         """The authors' sliding window over raw features (N, 438), see the module docstring."""
         import torch
 
-        from ..models.utt import audio_slots
+        from ..conditions.audio import BEAT_COLUMN
+        from ..models.utt import audio_slots, beat_slots
 
         cfg, utt, mate = self.config, self.bundle.utt, self.bundle.mate
         if raw.shape[1] != cfg.audio_dim:  # a config.json made for other music features
@@ -196,15 +216,26 @@ class UDEPipeline:
         p = 0 if prefix is None else prefix.shape[1]
         audio = torch.cat([audio.new_zeros(p * per, audio.shape[1]), audio[: n * per]])
         slots = p + n
+        # the beat phase of the whole segment, so that a window's edges know the beats beyond it
+        beats = None
+        if utt.cfg.beat_features:
+            column = torch.from_numpy(np.ascontiguousarray(raw[: n * per, BEAT_COLUMN], dtype=np.float32))
+            beats = beat_slots(torch.cat([column.new_zeros(p * per), column])[None], per)
         z = utt.draw_noise(batch, ctx.generator)
         kw = self._sample_kw(ctx)
+        cond_kw = self._audio_prompt(seg, batch, ctx.options.prompt_weight)
+        kw.update(cond_kw)
+
+        def music_slots(seq, first_slot: int):
+            part = None if beats is None else beats[:, first_slot:first_slot + seq.shape[1] // per]
+            return audio_slots(seq, per, part)
 
         def encode(first_slot: int, count: int):
             """The window's condition, and the sampling keywords with its music per slot."""
             window = audio[first_slot * per:(first_slot + count) * per][None]
             glob, seq, mask = mate(window, None, "audio")
             cond = glob.expand(batch, -1), seq.expand(batch, -1, -1), mask.expand(batch, -1)
-            return cond, dict(kw, slots=audio_slots(cond[1], per))
+            return cond, dict(kw, slots=music_slots(seq, first_slot).expand(batch, -1, -1))
 
         with torch.inference_mode():
             first = min(win, slots)
@@ -234,16 +265,31 @@ class UDEPipeline:
                 windows = torch.stack([audio[(s + h - win) * per:(s + h) * per] for s, h in part])
                 glob, seq, mask = mate(windows, None, "audio")
                 rep = lambda t: t.repeat_interleave(batch, dim=0)  # noqa: E731  window-major, then samples
-                caches, cond_mask = utt.condition_cache(rep(glob), rep(seq), rep(mask), z.repeat(len(part), 1))
-                music = rep(audio_slots(seq, per))
+                reps = {k: (v.repeat(len(part), 1) if k == "prompt" else
+                            tuple(t.repeat(len(part), 1, 1) for t in v) if k == "retrieved" else v)
+                        for k, v in cond_kw.items()}
+                caches, cond_mask = utt.condition_cache(rep(glob), rep(seq), rep(mask), z.repeat(len(part), 1),
+                                                        **reps)
+                music = rep(torch.cat([music_slots(seq[j:j + 1], s + h - win) for j, (s, h) in enumerate(part)]))
                 for j, (s, h) in enumerate(part):
                     ctx.check()
                     ctx.progress("sampling tokens", (s - p) / n)
                     rows = slice(j * batch, (j + 1) * batch)
                     out = utt.sample_after([(k[rows], v[rows]) for k, v in caches], cond_mask[rows], h,
-                                           prefix=tokens[:, -(win - h):], slots=music[rows], **kw)
+                                           prefix=tokens[:, -(win - h):], slots=music[rows],
+                                           **self._sample_kw(ctx))
                     tokens = torch.cat([tokens, out[:, win - h:]], dim=1)
         return tokens[:, p:]
+
+    def _audio_prompt(self, seg: Segment, batch: int, weight: float) -> dict:
+        """UTT keywords for a music segment's prompt: its MATE text vector and retrieval."""
+        if not seg.prompt.strip() or weight == 0:
+            return {}
+        if not self.config.utt.audio_prompt:
+            raise UDEError("this model cannot take a prompt on a music segment (it was trained "
+                           "without utt.audio_prompt); leave the music segment's prompt empty")
+        glob, _, _, kw = self._encode_text(seg.prompt, batch)
+        return dict(kw, prompt=glob, prompt_weight=weight)
 
     # --- decoding -----------------------------------------------------------------------
     def _decode(self, tokens, ctx: _Context):

@@ -72,6 +72,15 @@ class UTTConfig:
     # Not in the paper: add the music under each token to that token's input (utt.audio_slots),
     # so the model need not learn from positions alone which audio frames belong to a slot.
     aligned_audio: bool = False
+    # Not in the paper: retrieval-augmented conditioning (conditions/retrieval.py): the tokens
+    # of the `retrieval` training clips nearest the prompt join the condition; 0 = off.
+    retrieval: int = 0
+    retrieval_tokens: int = 40  # tokens kept per retrieved clip (8 s)
+    # Not in the paper: a music segment may carry a prompt; its MATE text vector joins glob'.
+    audio_prompt: bool = False
+    # Not in the paper: beat phase and beat interval of the music under each token slot
+    # (utt.beat_slots) join that slot's input, so the beat need not be found in 438 numbers.
+    beat_features: bool = False
     # conditional PatchGAN discriminator, trained together with MATE + UTT
     adv_weight: float = 0.1
     disc_width: int = 256

@@ -16,6 +16,14 @@ a projection of the music under token slot i (`audio_slots`: MATE's audio sequen
 averaged over each slot's frames). Position i predicts the token of slot i, so the music
 it has to move to arrives where it is needed instead of being found by attention among
 480 frames, which an hour of paired music does not teach. The projection starts at zero.
+With `beat_features` the slot also carries the beat phase and interval of its music
+(`beat_slots`, appended to the slot's MATE average), through its own zero-started projection.
+
+Two more additions, each a config option that old bundles lack and so load without:
+`retrieval` appends the tokens of the nearest training clips (conditions/retrieval.py) to
+the condition, each embedded with the motion vocabulary plus its own position and rank;
+`audio_prompt` lets a music segment carry a prompt, whose MATE text vector is added to
+glob' (scaled by a weight the caller chooses; the projection starts at zero).
 
 Sampling keeps a KV-cache: the condition and any given prefix are run once, then one
 token per step. The same masks drive the uncached path, which recomputes everything
@@ -96,11 +104,45 @@ def attention_mask(cond_mask: torch.Tensor, num_motion: int) -> torch.Tensor:
     return allowed[None, None] & keys[:, None, None, :]
 
 
-def audio_slots(seq: torch.Tensor, per_token: int) -> torch.Tensor:
-    """MATE's audio sequence (B, L, d) -> (B, L // per_token, d), each motion token's frames averaged."""
+def audio_slots(seq: torch.Tensor, per_token: int, beats: torch.Tensor | None = None) -> torch.Tensor:
+    """MATE's audio sequence (B, L, d) -> (B, L // per_token, d), each motion token's frames
+    averaged; with `beats` (beat_slots of the same frames) those columns appended."""
     b, length, d = seq.shape
     n = length // per_token
-    return seq[:, :n * per_token].reshape(b, n, per_token, d).mean(dim=2)
+    out = seq[:, :n * per_token].reshape(b, n, per_token, d).mean(dim=2)
+    return out if beats is None else torch.cat([out, beats[:, :n].to(out)], dim=-1)
+
+
+BEAT_DIMS = 4  # sin and cos of the beat phase, a beat in the slot, the beat interval
+
+
+def beat_slots(beat_column: torch.Tensor, per_token: int) -> torch.Tensor:
+    """(B, L) beat one-hot of the audio frames -> (B, L // per_token, BEAT_DIMS): the beat
+    phase at each slot's first frame as sin and cos, 1 where a beat falls in the slot, and
+    the local beat interval (seconds at 60 fps, minus 0.5). Before the first beat and after
+    the last the median interval carries the phase on; no beat at all gives zeros."""
+    b, length = beat_column.shape
+    n = length // per_token
+    out = beat_column.new_zeros(b, n, BEAT_DIMS, dtype=torch.float32)
+    starts = torch.arange(n, device=beat_column.device) * per_token
+    for i in range(b):
+        beats = torch.nonzero(beat_column[i, :n * per_token] > 0.5).flatten().float()
+        if len(beats) < 2:
+            continue
+        gaps = beats.diff()
+        period = gaps.median()
+        # beat times extended by one median period each side, so every slot has a bracket
+        ext = torch.cat([beats[:1] - period * torch.arange(64, 0, -1, device=beats.device), beats,
+                         beats[-1:] + period * torch.arange(1, 65, device=beats.device)])
+        t = starts.float()
+        j = torch.searchsorted(ext, t, right=True).clamp(1, len(ext) - 1) - 1
+        interval = ext[j + 1] - ext[j]
+        phase = (t - ext[j]) / interval
+        out[i, :, 0] = torch.sin(2 * torch.pi * phase)
+        out[i, :, 1] = torch.cos(2 * torch.pi * phase)
+        out[i, :, 2] = beat_column[i, :n * per_token].reshape(n, per_token).amax(1).float()
+        out[i, :, 3] = interval / 60.0 - 0.5
+    return out
 
 
 def filter_logits(logits: torch.Tensor, top_k: int | None = None, top_p: float | None = None) -> torch.Tensor:
@@ -145,14 +187,23 @@ class UTT(nn.Module):
         self.ln_f = nn.LayerNorm(d)
         self.head = nn.Linear(d, codebook_size, bias=False)
         self.slot_proj = nn.Linear(cond_dim, d) if cfg.aligned_audio else None
+        self.beat_proj = nn.Linear(BEAT_DIMS, d) if cfg.aligned_audio and cfg.beat_features else None
+        self.prompt_proj = nn.Linear(cond_dim, d) if cfg.audio_prompt else None
+        if cfg.retrieval:
+            self.ret_pos = nn.Parameter(torch.zeros(cfg.retrieval_tokens, d))
+            self.ret_rank = nn.Parameter(torch.zeros(cfg.retrieval, d))
         self.apply(self._init_weights)
         for name, p in self.named_parameters():
             if name.endswith("c_proj.weight"):  # GPT-2: residual projections scaled by depth
                 nn.init.normal_(p, 0.0, 0.02 / (2 * cfg.layers) ** 0.5)
         nn.init.normal_(self.cond_pos, 0.0, 0.02)
         nn.init.normal_(self.motion_pos, 0.0, 0.02)
-        if self.slot_proj is not None:  # a model starts (or is fine-tuned) as if it had none
-            nn.init.zeros_(self.slot_proj.weight)
+        for proj in (self.slot_proj, self.beat_proj, self.prompt_proj):
+            if proj is not None:  # a model starts (or is fine-tuned) as if it had none
+                nn.init.zeros_(proj.weight)
+        if cfg.retrieval:
+            nn.init.normal_(self.ret_pos, 0.0, 0.02)
+            nn.init.normal_(self.ret_rank, 0.0, 0.02)
 
     @staticmethod
     def _init_weights(m):
@@ -166,16 +217,28 @@ class UTT(nn.Module):
         s = self.cfg.noise_scale
         return (torch.rand(batch, self.cfg.noise_dim, generator=generator, device=device) * 2 - 1) * s
 
-    def condition(self, glob, seq, seq_mask, z):
-        """-> (condition embeddings (B, 1+L, d), valid mask (B, 1+L))."""
+    def condition(self, glob, seq, seq_mask, z, retrieved=None, prompt=None, prompt_weight: float = 1.0):
+        """-> (condition embeddings (B, C, d), valid mask (B, C)), C = 1 + L (+ k * R).
+        retrieved: (tokens (B, k, R), mask (B, k, R)) of retrieved clips or None; prompt:
+        (B, cond_dim) MATE text vector of a music segment's prompt or None; prompt_weight: a
+        number or (B, 1) per sample (training: 0 for windows without a prompt)."""
         b, length = seq.shape[0], seq.shape[1]
         if 1 + length > self.cfg.max_cond_len:
             raise ValueError(f"condition of {length} steps exceeds the UTT's {self.cfg.max_cond_len - 1}")
         if seq_mask is None:
             seq_mask = torch.ones(b, length, dtype=torch.bool, device=seq.device)
         g = self.glob_proj(glob) + self.noise_proj(z.to(glob))
+        if prompt is not None and self.prompt_proj is not None:
+            g = g + prompt_weight * self.prompt_proj(prompt.to(glob))
         h = torch.cat([g[:, None], self.seq_proj(seq)], dim=1) + self.cond_pos[: 1 + length]
         mask = torch.cat([seq_mask.new_ones(b, 1), seq_mask.to(torch.bool)], dim=1)
+        if retrieved is not None and self.cfg.retrieval:
+            tokens, rmask = retrieved
+            k, r = tokens.shape[1], min(tokens.shape[2], self.cfg.retrieval_tokens)
+            k = min(k, self.cfg.retrieval)
+            emb = self.tok_emb(tokens[:, :k, :r]) + self.ret_pos[:r] + self.ret_rank[:k, None]
+            h = torch.cat([h, emb.flatten(1, 2)], dim=1)
+            mask = torch.cat([mask, rmask[:, :k, :r].flatten(1).to(torch.bool)], dim=1)
         return h, mask
 
     def _motion(self, ids, offset: int = 0, slots=None):
@@ -185,7 +248,11 @@ class UTT(nn.Module):
             raise ValueError(f"motion of {offset + n} tokens exceeds the UTT block size {self.cfg.block_size}")
         h = self.tok_emb(ids) + self.motion_pos[offset: offset + n]
         if slots is not None and self.slot_proj is not None:
-            s = self.slot_proj(slots[:, offset: offset + n])
+            part = slots[:, offset: offset + n]
+            d = self.slot_proj.in_features
+            s = self.slot_proj(part[..., :d])
+            if self.beat_proj is not None and part.shape[-1] > d:
+                s = s + self.beat_proj(part[..., d:])
             h = torch.cat([h[:, :s.shape[1]] + s, h[:, s.shape[1]:]], dim=1)
         return h
 
@@ -220,23 +287,25 @@ class UTT(nn.Module):
             else glob.new_zeros(glob.shape[0], self.cfg.noise_dim)
 
     # teacher forcing ---------------------------------------------------------------------
-    def forward(self, glob, seq, seq_mask, tokens, z=None, slots=None):
+    def forward(self, glob, seq, seq_mask, tokens, z=None, slots=None, retrieved=None, prompt=None,
+                prompt_weight=1.0):
         """Logits (B, N, K): logit i predicts token i from the start token and tokens < i.
         z=None draws noise in training mode and uses z = 0 in eval mode; slots: audio_slots
-        of a music condition (None for text)."""
+        of a music condition (None for text); retrieved, prompt: as `condition`."""
         self._check_tokens(tokens)
         if tokens.shape[1] == 0:
             raise ValueError("teacher forcing needs at least one target token")
-        cond, cond_mask = self.condition(glob, seq, seq_mask, self._default_z(glob, z))
+        cond, cond_mask = self.condition(glob, seq, seq_mask, self._default_z(glob, z), retrieved, prompt,
+                                         prompt_weight)
         ids = torch.cat([self._start(tokens.shape[0], tokens.device), tokens[:, :-1]], dim=1)
         h, _ = self._hidden(cond, cond_mask, ids, slots)
         return self.head(h)
 
-    def condition_cache(self, glob, seq, seq_mask, z):
+    def condition_cache(self, glob, seq, seq_mask, z, **cond_kw):
         """(per-block (k, v) of the condition, its mask (B, 1+L)). The condition never
         attends to motion, so this serves whatever tokens follow: the audio window
         computes it for many windows in one batch, ahead of their sampling steps."""
-        cond, cond_mask = self.condition(glob, seq, seq_mask, z)
+        cond, cond_mask = self.condition(glob, seq, seq_mask, z, **cond_kw)
         h, keys, caches = self.drop(cond), cond_mask[:, None, None, :], []
         for block in self.blocks[:-1]:
             h, c = block(h, keys)
@@ -274,10 +343,11 @@ class UTT(nn.Module):
     @torch.no_grad()
     def sample(self, glob, seq, seq_mask, num_tokens: int, prefix=None, temperature: float = 1.0,
                top_k: int | None = None, top_p: float | None = None, generator=None, z=None,
-               use_cache: bool = True, slots=None) -> torch.Tensor:
+               use_cache: bool = True, slots=None, **cond_kw) -> torch.Tensor:
         """Tokens (B, P + num_tokens): the prefix (B, P), kept as given, then new tokens.
         z=None draws z ~ U(-noise_scale, noise_scale) from `generator` (the demo's recipe);
-        pass zeros for the deterministic variant."""
+        pass zeros for the deterministic variant. cond_kw: retrieved, prompt, prompt_weight
+        as `condition`."""
         b, device = glob.shape[0], glob.device
         prefix = self._check_prefix(prefix, b, device, num_tokens)
         if num_tokens == 0:
@@ -287,7 +357,7 @@ class UTT(nn.Module):
         try:
             if z is None:
                 z = self.draw_noise(b, generator, device)
-            cond, cond_mask = self.condition(glob, seq, seq_mask, z)
+            cond, cond_mask = self.condition(glob, seq, seq_mask, z, **cond_kw)
             ids = torch.cat([self._start(b, device), prefix], dim=1)
             pick = lambda logits: sample_logits(logits, temperature, top_k, top_p, generator)  # noqa: E731
             if not use_cache:

@@ -9,8 +9,9 @@ Each clip is retargeted onto SMPL-24 (`ude_core.io.bvh_to_smpl.bvh_to_motion`, a
 rate from `CMU data.csv`), its root translation scaled from the source body's leg
 length to SMPL's (otherwise a tall source body slides its SMPL feet), glitch frames at
 its ends trimmed, resampled to 20 fps, canonicalised, and mirrored for augmentation.
-Texts are built from the labels (several phrasings, a few held out of training) and
-from CMU's descriptions. Clips are split 85/7.5/7.5 by clip, stratified by content,
+Texts are built from the labels (several phrasings, a few held out of training), from
+CMU's descriptions, from natural descriptions of each kind and from the motion itself
+(describe.py). Clips are split 85/7.5/7.5 by clip, stratified by content,
 deterministic by seed; a mirror (and any music pairing) stays in its original's split,
 and a rebuild keeps an existing `splits.json`. Dance and rhythmic clips are paired with
 synthetic music by `music_pairs.pair_with_music`. Every clip that fails is reported in
@@ -34,11 +35,11 @@ import numpy as np
 from ude_core.errors import UDEError, atomic_output
 from ude_core.motion.motion import swap_left_right
 from ude_research.data.card import data_card
-from ude_research.data.convert import TARGET_FPS, convert_worker, dominant_side, one_line, smpl_leg_length
+from ude_research.data.convert import TARGET_FPS, convert_worker, one_line, smpl_leg_length
+from ude_research.data.describe import add_texts_parser, clip_rng, describe_clip, mirrored_texts
 from ude_research.data.sources import BANDAI_LICENCE, CMU_LICENCE, SourceClip, list_clips, locate_sources
 from ude_research.data.splits import FRACTIONS, assign_splits, read_existing_splits, stratum
-from ude_research.data.texts import (CMU_TEMPLATES, HELD_OUT_CMU, HELD_OUT_TEMPLATES, SIDE_CONTENT, TEMPLATES,
-                                     bandai_texts, cmu_texts, split_texts)
+from ude_research.data.texts import CMU_TEMPLATES, HELD_OUT_CMU, HELD_OUT_TEMPLATES, TEMPLATES, split_texts
 
 
 @dataclass
@@ -166,22 +167,17 @@ def _build(cfg, out, specs, notes, t_start, log):
     for name in names:
         spec, motion, info = chosen[name]
         split = splits[name]
-        rng = np.random.default_rng([cfg.seed, zlib.crc32(name.encode())])
+        original_texts = describe_clip(spec.source, spec.labels, motion, clip_rng(cfg.seed, name))
         if spec.source == "bandai":
-            content, style = spec.labels["content"], spec.labels["style"]
-            side = dominant_side(motion, SIDE_CONTENT[content][0]) if content in SIDE_CONTENT else None
-            original_texts = bandai_texts(content, style, rng, side)
-            labels = {"content": content, "style": style, "set": spec.labels["set"]}
+            labels = {"content": spec.labels["content"], "style": spec.labels["style"], "set": spec.labels["set"]}
         else:
-            desc = spec.labels.get("description") or ""
-            original_texts = cmu_texts(desc) if desc else {"cmu_person": "a person moves"}
-            labels = {"description": desc, "subject": spec.labels["subject"], "trial": spec.labels["trial"],
-                      "conversion": spec.labels["conversion"]}
+            labels = {"description": spec.labels.get("description") or "", "subject": spec.labels["subject"],
+                      "trial": spec.labels["trial"], "conversion": spec.labels["conversion"]}
         for mirrored in (False, True):
             m = motion.mirror() if mirrored else motion
             by_template, lab = original_texts, dict(labels)
             if mirrored:  # the body's sides swap, and so do the words and the labels
-                by_template = {k: swap_left_right(v) for k, v in original_texts.items()}
+                by_template = mirrored_texts(original_texts)
                 for key in ("content", "description"):
                     if key in lab:
                         lab[key] = swap_left_right(lab[key])
@@ -378,6 +374,7 @@ def add_data_parser(subparsers) -> None:
                    help="how far a paired tempo may lie from the motion's own, as a fraction (default 0.3)")
     b.add_argument("--no-music", action="store_true", help="skip the music pairing")
     b.set_defaults(func=cmd_data_build)
+    add_texts_parser(sub)
     from ude_research.data.humanml3d_aistpp import add_parsers
 
     add_parsers(sub)

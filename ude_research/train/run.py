@@ -287,16 +287,24 @@ def model_card(run) -> str:
             "Replace this file with the card of the data build, which names each source and its licence.\n")
 
 
-def export_stage(run, modules: dict, card: str) -> None:
+def export_stage(run, modules: dict, card: str, extra_stats: dict | None = None) -> None:
     """Write this stage's `modules` into the bundle at --out; the other modules stay as they are.
+    `extra_stats` (the UTT's retrieval index) joins the dataset's normalisation; a bundle's
+    earlier ones are kept, unless a new VQ makes their tokens meaningless.
 
     save_bundle replaces its whole folder, which would take train/ with it, so the stage's
     files are built as a bundle beside the training state and moved in one by one (each
     move atomic; config.json, identical for every stage, last)."""
     from ude_core.models.bundle import default_stats, save_bundle
 
+    from ude_core.models.bundle import _read_safetensors
+
     stats = default_stats(run.cfg)
+    old = run.out / "stats.safetensors"
+    if old.is_file() and "vq" not in modules:
+        stats.update({k: v for k, v in _read_safetensors(old).items() if k.startswith("retrieval_")})
     stats.update({k: np.asarray(v, np.float32) for k, v in run.ds.stats.items()})
+    stats.update(extra_stats or {})
     staging = run.out / "train" / ".export"
     shutil.rmtree(staging, ignore_errors=True)
     save_bundle(staging, run.cfg, modules, stats, card)

@@ -133,7 +133,7 @@ def train(opts: TrainOptions) -> dict:
     finally:
         log.close()
     if dist.main:
-        export_stage(run, st.export(), card)
+        export_stage(run, st.export(), card, st.export_stats() if hasattr(st, "export_stats") else None)
     dist.barrier()
     status = "finished" if result["finished"] else \
         f"stopped ({result['stopped']}; the same command resumes)"

@@ -1,4 +1,15 @@
-"""The UTT stage: MATE + UTT by teacher forcing, then with the discriminator."""
+"""The UTT stage: MATE + UTT by teacher forcing, then with the discriminator.
+
+With the UTT's additions switched on in the config:
+- `retrieval`: the stage builds the retrieval index from the train clips (their first
+  window's tokens, their texts' mean sentence embedding) and ships it in the bundle's
+  stats; each text window is shown the clips nearest its text, never its own clip or its
+  mirror, and a tenth of the windows none, so that the model works without as well.
+- `audio_prompt`: a music window of a walk or run always carries one of its clip's texts
+  as prompt, a dance window half of the time; so music alone means dance, and a prompt can
+  ask for a walk to the beat. Prompted windows get retrieval by their prompt.
+- `beat_features`: each music slot hears the beat phase of its clip's music.
+"""
 
 from __future__ import annotations
 
@@ -10,21 +21,40 @@ from ude_research.train.run import make_optimizer, optimizer_step
 from ude_research.train.tokens import TokenData, pick_rows, token_batch
 
 
+RETRIEVAL_DROP = 0.1  # share of windows trained without retrieved clips
+DANCE_PROMPT = 0.5  # share of dance music windows that carry their clip's text as prompt
+
+
+def is_dance(clip) -> bool:
+    content = clip.tags.get("content", "")
+    return content.startswith("dance") or clip.tags.get("stratum") == "cmu:dance"
+
+
 class TextCache:
     """Frozen text encoder outputs per distinct string (fp16 on the CPU)."""
 
     def __init__(self, encoder):
         self.encoder, self.store = encoder, {}
 
-    def batch(self, texts: list[str], device):
-        import torch
-
+    def _fill(self, texts):
         missing = sorted({t for t in texts if t not in self.store})
         for i in range(0, len(missing), 64):
             part = missing[i:i + 64]
             hidden, mask = self.encoder.encode(part)
             for j, t in enumerate(part):
                 self.store[t] = hidden[j, : int(mask[j].sum())].half().cpu()
+
+    def sentences(self, texts: list[str]):
+        """(N, D) unit sentence embeddings (conditions.retrieval.sentence_embedding)."""
+        import torch
+
+        self._fill(texts)
+        return torch.nn.functional.normalize(torch.stack([self.store[t].float().mean(0) for t in texts]), dim=-1)
+
+    def batch(self, texts: list[str], device):
+        import torch
+
+        self._fill(texts)
         length = max(len(self.store[t]) for t in texts)
         feats = torch.zeros(len(texts), length, self.encoder.dim)
         mask = torch.zeros(len(texts), length, dtype=torch.bool)
@@ -45,10 +75,14 @@ def generator_module(mate, utt, per_token: int):
             super().__init__()
             self.mate, self.utt = mate, utt
 
-        def forward(self, features, mask, modality, tokens):
+        def forward(self, features, mask, modality, tokens, retrieved=None, prompt=None, beats=None):
+            """prompt: (text features, mask, row weights (B, 1)) of music windows' prompts."""
             glob, seq, seq_mask = self.mate(features, mask, modality)
-            slots = audio_slots(seq, per_token) if modality == "audio" else None
-            return glob, self.utt(glob, seq, seq_mask, tokens, slots=slots)
+            slots = audio_slots(seq, per_token, beats) if modality == "audio" else None
+            kw = {}
+            if prompt is not None:
+                kw = dict(prompt=self.mate(prompt[0], prompt[1], "text")[0], prompt_weight=prompt[2])
+            return glob, self.utt(glob, seq, seq_mask, tokens, slots=slots, retrieved=retrieved, **kw)
 
     return Generator()
 
@@ -96,31 +130,109 @@ class UTTStage:
         self.modules = {"mate": self.mate, "utt": self.utt, "discriminator": self.disc}
         self.optimizers = {"gen": make_optimizer(self.gen_core, run.lr, run.opts.weight_decay),
                            "disc": make_optimizer(self.disc, run.lr, run.opts.weight_decay, betas=(0.5, 0.9))}
+        # a clip, its mirror and its music pairings share a group: retrieval never crosses it
+        self.group = [c.tags.get("original", c.name) for c in ds.clips]
+        names = {g: k for k, g in enumerate(sorted(set(self.group)))}
+        self.group = [names[g] for g in self.group]
+        self.index = self._build_index() if cfg.utt.retrieval else None
         self.adv = run.opts.adv and cfg.utt.adv_weight > 0
         self.adv_start = run.opts.adv_start if run.opts.adv_start is not None else run.opts.steps // 5
         self.used_adv = False
 
-    def condition(self, modality: str, rows: list[int], spans, rng):
-        """MATE input for the windows: one text per clip, or the music under the window."""
+    def _build_index(self):
+        """The retrieval index over the train clips without music (see the module docstring)."""
         import torch
 
-        ds, dev = self.run.ds, self.run.dist.device
+        from ude_core.conditions.retrieval import RetrievalIndex
+        from ude_research.train.run import say
+
+        ds, r = self.run.ds, self.run.cfg.utt.retrieval_tokens
+        clips = [i for i in self.pools["train", "text"] if not ds.clips[i].has_audio]
+        if not clips or self.texts is None:
+            raise UDEError("utt.retrieval needs train clips with texts")
+        say(self.run, f"retrieval index: encoding the texts of {len(clips)} train clips")
+        emb, tokens, lengths = [], torch.zeros(len(clips), r, dtype=torch.long), []
+        for k, ci in enumerate(clips):
+            texts = [t for t in ds.clips[ci].texts if t.strip()]
+            emb.append(torch.nn.functional.normalize(self.texts.sentences(texts).mean(0), dim=0))
+            row = int(self.tok.rows(ci)[0])
+            t = self.tok.tokens[self.tok.table[row, 2]:self.tok.table[row, 2] + self.tok.table[row, 3]][:r]
+            tokens[k, :len(t)] = torch.from_numpy(np.asarray(t, np.int64))
+            lengths.append(len(t))
+        return RetrievalIndex(torch.stack(emb), tokens, torch.tensor(lengths),
+                              torch.tensor([self.group[ci] for ci in clips]))
+
+    def _retrieved(self, texts: list[str], clip_ids: list[int], keep):
+        """Retrieved tokens for the windows' texts, never from the window's own clip."""
+        import torch
+
+        if self.index is None:
+            return None
+        own = torch.tensor([self.group[ci] for ci in clip_ids])
+        entries = self.index.nearest(self.texts.sentences(texts), self.run.cfg.utt.retrieval, own)
+        tokens, mask = self.index.gather(entries, torch.as_tensor(keep))
+        return tokens.to(self.run.dist.device), mask.to(self.run.dist.device)
+
+    def _texts(self, spans, rng) -> list[str]:
+        """One of each window's clip texts ("" for a clip without)."""
+        ds, texts = self.run.ds, []
+        for ci, _, _ in spans:
+            options = [t for t in ds.clips[ci].texts if t.strip()]
+            if not options:
+                texts.append("")
+                continue
+            texts.append(options[int(rng.integers(0, len(options)))] if rng is not None else options[0])
+        return texts
+
+    def condition(self, modality: str, rows: list[int], spans, rng):
+        """MATE input for the windows and the UTT keywords: (features, mask, extra), where
+        extra holds retrieved tokens, music prompts and beat slots as the config asks."""
+        import torch
+
+        ds, dev, cfg = self.run.ds, self.run.dist.device, self.run.cfg
+        clip_ids = [ci for ci, _, _ in spans]
+        extra = {}
         if modality == "text":
-            texts = []
-            for ci, _, _ in spans:
-                options = [t for t in ds.clips[ci].texts if t.strip()]
-                texts.append(options[int(rng.integers(0, len(options)))] if rng is not None else options[0])
-            return self.texts.batch(texts, dev)
-        per = self.run.cfg.audio_per_token
+            texts = self._texts(spans, rng)
+            keep = np.ones(len(texts), bool) if rng is None else rng.random(len(texts)) >= RETRIEVAL_DROP
+            extra["retrieved"] = self._retrieved(texts, clip_ids, keep)
+            return (*self.texts.batch(texts, dev), extra)
+        from ude_core.conditions.audio import BEAT_COLUMN
+        from ude_core.models.utt import beat_slots
+
+        per = cfg.audio_per_token
         n = max(s[2] for s in spans) * per
         audio = np.zeros((len(rows), n, ds.audio.shape[1]), np.float32)
         mask = np.zeros((len(rows), n), bool)
+        beats = torch.zeros(len(rows), n // per, 4)
         for i, (ci, start, k) in enumerate(spans):
             clip = ds.clips[ci]
-            a = clip.audio_start + start * per // self.run.cfg.downsample
+            a = clip.audio_start + start * per // cfg.downsample
             chunk = np.asarray(ds.audio[a:a + k * per])
             audio[i, :len(chunk)], mask[i, :len(chunk)] = ds.normalise_audio(chunk), True
-        return torch.from_numpy(audio).to(dev), torch.from_numpy(mask).to(dev)
+            if cfg.utt.beat_features:  # the whole clip's beats, as generation sees the whole song
+                column = np.array(ds.audio[clip.audio_start:clip.audio_start + clip.length * per // cfg.downsample,
+                                             BEAT_COLUMN], np.float32)
+                slots = beat_slots(torch.from_numpy(column)[None], per)[0]
+                part = slots[start // cfg.downsample:start // cfg.downsample + k]
+                beats[i, :len(part)] = part
+        if cfg.utt.beat_features:
+            extra["beats"] = beats.to(dev)
+        if cfg.utt.audio_prompt and self.texts is not None:
+            texts = self._texts(spans, rng)
+            if rng is None:  # validation: walks and runs prompted, dance not
+                keep = np.array([bool(t) and not is_dance(ds.clips[ci]) for t, ci in zip(texts, clip_ids)])
+            else:
+                keep = np.array([bool(t) and (not is_dance(ds.clips[ci]) or rng.random() < DANCE_PROMPT)
+                                 for t, ci in zip(texts, clip_ids)])
+            if keep.any():
+                filler = next(t for t, k in zip(texts, keep) if k)  # rows without a prompt weigh 0
+                texts = [t or filler for t in texts]
+                feats, fmask = self.texts.batch(texts, dev)
+                weight = torch.from_numpy(keep.astype(np.float32))[:, None].to(dev)
+                extra["prompt"] = (feats, fmask, weight)
+                extra["retrieved"] = self._retrieved(texts, clip_ids, keep)
+        return torch.from_numpy(audio).to(dev), torch.from_numpy(mask).to(dev), extra
 
     def train_step(self, step: int, fresh_start: bool) -> dict:
         import torch
@@ -134,8 +246,8 @@ class UTTStage:
         size = (run.opts.audio_batch or run.opts.batch) if modality == "audio" else run.opts.batch
         rows = pick_rows(self.tok, self.pools["train", modality], size, run.rng, self.p["train", modality])
         tokens, tmask, spans = token_batch(run, self.tok, rows)
-        feats, fmask = self.condition(modality, rows, spans, run.rng)
-        glob, logits = self.gen(feats, fmask, modality, tokens)
+        feats, fmask, extra = self.condition(modality, rows, spans, run.rng)
+        glob, logits = self.gen(feats, fmask, modality, tokens, **extra)
         ce = F.cross_entropy(logits[tmask], tokens[tmask])
         acc = (logits.argmax(-1) == tokens)[tmask].float().mean()
         out = {f"ce_{modality}": ce, f"acc_{modality}": acc}
@@ -186,8 +298,8 @@ class UTTStage:
                 ce, acc, count = 0.0, 0.0, 0
                 for i in range(0, len(rows), run.opts.batch):
                     tokens, tmask, spans = token_batch(run, self.tok, rows[i:i + run.opts.batch])
-                    feats, fmask = self.condition(modality, rows[i:i + run.opts.batch], spans, None)
-                    _, logits = self.gen_core(feats, fmask, modality, tokens)
+                    feats, fmask, extra = self.condition(modality, rows[i:i + run.opts.batch], spans, None)
+                    _, logits = self.gen_core(feats, fmask, modality, tokens, **extra)
                     k = int(tmask.sum())
                     ce += float(F.cross_entropy(logits[tmask], tokens[tmask], reduction="sum"))
                     acc += float((logits.argmax(-1) == tokens)[tmask].sum())
@@ -195,6 +307,9 @@ class UTTStage:
                 out[f"val_ce_{modality}"], out[f"val_acc_{modality}"] = ce / count, acc / count
         self.gen_core.train()
         return out
+
+    def export_stats(self) -> dict:
+        return {} if self.index is None else self.index.to_stats()
 
     def export(self) -> dict:
         mods = {"mate": self.mate, "utt": self.utt}
