@@ -62,10 +62,20 @@ def _pool_map(fn, items, workers):
         yield from map(fn, items)
         return
     import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+    from concurrent.futures.process import BrokenProcessPool
 
     os.environ.setdefault("OMP_NUM_THREADS", "1")
-    with mp.get_context("fork").Pool(workers) as pool:
-        yield from pool.imap(fn, items, chunksize=4)
+    # Not multiprocessing.Pool: when a worker dies (a crash in a native library), its task
+    # is lost and Pool waits for it forever; the executor says so instead. Spawned, not
+    # forked: a forked child that calls into torch's or numba's native thread pools set up
+    # by the parent can crash.
+    with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
+        try:
+            yield from pool.map(fn, items, chunksize=4)
+        except BrokenProcessPool:
+            raise UDEError("a worker process of the build died (a crash in a native library; run again, "
+                           "or with --workers 1 to see it)") from None
 
 
 def _pair_worker(args):
