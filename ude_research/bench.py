@@ -417,7 +417,7 @@ def run(opts: BenchOptions, say=print) -> dict:
         tmp = Path(tmp_name)
         song30 = write_song(tmp / "song30.wav", 9.0 if opts.quick else 30.0)  # quick: 5 window slides
         pipes = _pipelines(opts, tmp)
-        # warm up: lazy imports, librosa's numba kernels, torch's first-call costs
+        # warm up: lazy imports, torch's first-call costs
         warm, _ = pipes["default"]
         warm.generate([Segment("audio", path=str(song30), end=8.4)])
         for name, (pipe, note) in pipes.items():

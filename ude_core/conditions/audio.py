@@ -11,6 +11,11 @@ Long songs are computed in chunks with margins that are trimmed again, so a
 10-minute file stays within a few hundred MB while matching the one-shot
 computation. The parts that need the whole song (dB reference level, tuning,
 tempo, beat tracking) are done on small whole-song arrays gathered from the chunks.
+
+The numbers are librosa's (the model was trained on them), computed by our own numpy
+code in audio_dsp without librosa or numba: no compile step on the first run.
+Decoding is libsndfile's (soundfile: wav, flac, ogg, mp3 and more) with soxr resampling;
+only formats libsndfile lacks go through librosa/audioread, when installed.
 """
 
 from __future__ import annotations
@@ -226,7 +231,7 @@ def audio_features(samples: np.ndarray, chunk_seconds: float = 30.0,
     CQT filter (about 0.8 s to each side, at C1), so with 2 s chunking changes the
     result only by float rounding.
     """
-    import librosa
+    from . import audio_dsp as dsp
 
     y = np.ascontiguousarray(samples, dtype=np.float32)
     if y.ndim != 1:
@@ -243,62 +248,55 @@ def audio_features(samples: np.ndarray, chunk_seconds: float = 30.0,
     chunk = max(1, int(round(chunk_seconds * AUDIO_FPS)))
     margin = max(0, int(round(margin_seconds * AUDIO_FPS)))
     out = np.zeros((n, AUDIO_DIM), np.float32)
+    mel_basis = dsp.mel_filters(SAMPLE_RATE)  # onset_strength's fmax 0.5 sr is the default too
 
-    with warnings.catch_warnings():
-        # librosa warns about n_fft longer than very short inputs and empty tuning sets
-        # on silence; both are handled (zero padding, tuning 0).
-        warnings.simplefilter("ignore", UserWarning)
+    mel = np.zeros((128, n), np.float32)  # mel power of the mix (for MFCC)
+    mel_perc = np.zeros((128, n), np.float32)  # mel power of the percussive part (onsets)
+    harmonic = np.zeros_like(y)
+    pitches, mags = [], []
+    # Pass 1: everything frame-local, plus the harmonic signal for the CQT pass.
+    for f0, f1, s0, s1, j0 in _chunks(n, len(y), chunk, margin):
+        seg = y[s0:s1]
+        core = slice(j0, j0 + f1 - f0)
+        spec = dsp.stft(seg)
+        mel[:, f0:f1] = mel_basis @ np.abs(spec[:, core]) ** 2
+        h, p = dsp.hpss(seg, spec)
+        del spec
+        mel_perc[:, f0:f1] = mel_basis @ np.abs(dsp.stft(p)[:, core]) ** 2
+        # estimate_tuning's piptrack is frame-local; its median threshold is global.
+        pitch, mag = dsp.piptrack(np.abs(dsp.stft(h)[:, core]), SAMPLE_RATE, n_fft=2048)
+        keep = pitch > 0
+        pitches.append(pitch[keep])
+        mags.append(mag[keep])
+        c0, c1 = f0 * HOP_LENGTH, (len(y) if f1 == n else f1 * HOP_LENGTH)
+        harmonic[c0:c1] = h[c0 - s0:c1 - s0]
+        del seg, h, p, pitch, mag, keep
 
-        mel = np.zeros((128, n), np.float32)  # mel power of the mix (for MFCC)
-        mel_perc = np.zeros((128, n), np.float32)  # mel power of the percussive part (onsets)
-        harmonic = np.zeros_like(y)
-        pitches, mags = [], []
-        # Pass 1: everything frame-local, plus the harmonic signal for the CQT pass.
-        for f0, f1, s0, s1, j0 in _chunks(n, len(y), chunk, margin):
-            seg = y[s0:s1]
-            mel[:, f0:f1] = librosa.feature.melspectrogram(y=seg, sr=SAMPLE_RATE)[:, j0:j0 + f1 - f0]
-            h, p = _hpss(seg)
-            mel_perc[:, f0:f1] = librosa.feature.melspectrogram(
-                y=p, sr=SAMPLE_RATE, fmax=0.5 * SAMPLE_RATE)[:, j0:j0 + f1 - f0]
-            # estimate_tuning's piptrack is frame-local; its median threshold is global.
-            pitch, mag = librosa.piptrack(y=h, sr=SAMPLE_RATE, n_fft=2048)
-            pitch, mag = pitch[:, j0:j0 + f1 - f0], mag[:, j0:j0 + f1 - f0]
-            keep = pitch > 0
-            pitches.append(pitch[keep])
-            mags.append(mag[keep])
-            c0, c1 = f0 * HOP_LENGTH, (len(y) if f1 == n else f1 * HOP_LENGTH)
-            harmonic[c0:c1] = h[c0 - s0:c1 - s0]
-            del seg, h, p, pitch, mag, keep
+    mfcc = dsp.mfcc(dsp.power_to_db(mel, ref=mel.max()), n_mfcc=20)
+    out[:, MFCC_COLUMNS] = mfcc.T
+    out[:, MFCC_DELTA_COLUMNS] = dsp.delta(mfcc, width=3).T
+    del mel, mfcc
 
-        mfcc = librosa.feature.mfcc(S=librosa.power_to_db(mel, ref=np.max), n_mfcc=20)
-        out[:, MFCC_COLUMNS] = mfcc.T
-        out[:, MFCC_DELTA_COLUMNS] = librosa.feature.delta(mfcc, width=3).T
-        del mel, mfcc
+    tuning = _tuning(np.concatenate(pitches), np.concatenate(mags))
+    del pitches, mags
+    # Pass 2: chroma of the harmonic part, with the whole song's tuning.
+    for f0, f1, s0, s1, j0 in _chunks(n, len(y), chunk, margin):
+        chroma = dsp.chroma_cqt(harmonic[s0:s1], SAMPLE_RATE, HOP_LENGTH, tuning=tuning)
+        out[f0:f1, CHROMA_COLUMNS] = chroma[:, j0:j0 + f1 - f0].T
+    del harmonic
 
-        tuning = _tuning(np.concatenate(pitches), np.concatenate(mags))
-        del pitches, mags
-        # Pass 2: chroma of the harmonic part, with the whole song's tuning.
-        for f0, f1, s0, s1, j0 in _chunks(n, len(y), chunk, margin):
-            chroma = librosa.feature.chroma_cqt(y=harmonic[s0:s1], sr=SAMPLE_RATE,
-                                                n_chroma=12, tuning=tuning)
-            out[f0:f1, CHROMA_COLUMNS] = chroma[:, j0:j0 + f1 - f0].T
-        del harmonic
+    onset = dsp.onset_strength(dsp.power_to_db(mel_perc)).astype(np.float32)
+    del mel_perc
+    onset = onset[:n]
+    out[:, ONSET_COLUMN] = onset
 
-        onset = librosa.onset.onset_strength(S=librosa.power_to_db(mel_perc), sr=SAMPLE_RATE,
-                                             aggregate=np.median).astype(np.float32)
-        del mel_perc
-        onset = onset[:n]
-        out[:, ONSET_COLUMN] = onset
-
-        out[:, TEMPOGRAM_COLUMNS] = tempogram(onset, TEMPOGRAM_WIN, chunk * 4)
-        if onset.any():
-            # beat_track's own tempo estimate, from the chunked 8 s tempogram's mean.
-            tempo_mean = tempogram(onset, TEMPO_WIN, chunk * 4).mean(axis=0, dtype=np.float64)
-            bpm = librosa.feature.tempo(tg=tempo_mean.astype(np.float32)[:, None],
-                                        sr=SAMPLE_RATE, hop_length=HOP_LENGTH)
-            _, beats = librosa.beat.beat_track(onset_envelope=onset, sr=SAMPLE_RATE,
-                                               hop_length=HOP_LENGTH, bpm=bpm)
-            out[beats[beats < n], BEAT_COLUMN] = 1.0
+    out[:, TEMPOGRAM_COLUMNS] = tempogram(onset, TEMPOGRAM_WIN, chunk * 4)
+    if onset.any():
+        # beat_track's own tempo estimate, from the chunked 8 s tempogram's mean.
+        tempo_mean = tempogram(onset, TEMPO_WIN, chunk * 4).mean(axis=0, dtype=np.float64)
+        bpm = dsp.tempo(tempo_mean.astype(np.float32), SAMPLE_RATE, HOP_LENGTH)
+        beats = dsp.beat_track(onset, bpm, SAMPLE_RATE / HOP_LENGTH)
+        out[beats[beats < n], BEAT_COLUMN] = 1.0
 
     # Silence and degenerate inputs must still give usable numbers.
     np.nan_to_num(out, copy=False, nan=0.0, posinf=0.0, neginf=0.0)
@@ -309,41 +307,21 @@ def tempogram(onset: np.ndarray, win_length: int = TEMPOGRAM_WIN,
               chunk: int = 4 * 60 * AUDIO_FPS) -> np.ndarray:
     """(N, win_length) librosa tempogram of a 60 fps onset envelope. It is frame-local,
     so it is computed in chunks (with 8 s of margin) in bounded memory for any length."""
-    import librosa
+    from .audio_dsp import tempogram as frame_tempogram
 
     n = len(onset)
     out = np.zeros((n, win_length), np.float32)
     for f0, f1, a, b, j0 in _chunks(n, n, chunk, TEMPO_WIN, hop=1):
-        tg = librosa.feature.tempogram(onset_envelope=np.ascontiguousarray(onset[a:b]), sr=SAMPLE_RATE,
-                                       hop_length=HOP_LENGTH, win_length=win_length)
+        tg = frame_tempogram(np.ascontiguousarray(onset[a:b]), win_length)
         out[f0:f1] = tg[:, j0:j0 + f1 - f0].T
     return out
 
 
 def _hpss(y: np.ndarray, kernel: int = 31) -> tuple[np.ndarray, np.ndarray]:
-    """librosa.effects.hpss(y) with its defaults, bit for bit, about 4x faster: scipy's
-    2-D median filter was half the cost of all features, its 1-D one is ten times faster."""
-    import librosa
+    """librosa.effects.hpss(y) with its defaults, bit for bit (audio_dsp.hpss)."""
+    from .audio_dsp import hpss
 
-    stft = librosa.stft(y, n_fft=2048)
-    mag, phase = librosa.magphase(stft)
-    harm, perc = _median(mag, kernel, axis=1), _median(mag, kernel, axis=0)
-    mask_h = librosa.util.softmask(harm, perc, power=2.0, split_zeros=True)
-    mask_p = librosa.util.softmask(perc, harm, power=2.0, split_zeros=True)
-    return tuple(librosa.istft((mag * m) * phase, dtype=y.dtype, n_fft=2048, length=len(y))
-                 for m in (mask_h, mask_p))
-
-
-def _median(x: np.ndarray, size: int, axis: int) -> np.ndarray:
-    """ndimage.median_filter along one axis of a 2-D array, mode "reflect", through the
-    1-D filter: rows padded with their own mirror images and laid end to end."""
-    from scipy import ndimage
-
-    r = size // 2
-    rows = np.moveaxis(x, axis, -1)
-    padded = np.ascontiguousarray(np.pad(rows, [(0, 0), (r, r)], mode="symmetric"))
-    flat = ndimage.median_filter(padded.ravel(), size=size, mode="reflect")
-    return np.moveaxis(flat.reshape(padded.shape)[:, r:-r], -1, axis)
+    return hpss(y, kernel=kernel)
 
 
 def _chunks(n: int, length: int, chunk: int, margin: int, hop: int = HOP_LENGTH):
@@ -360,13 +338,14 @@ def _chunks(n: int, length: int, chunk: int, margin: int, hop: int = HOP_LENGTH)
 
 
 def _tuning(pitches: np.ndarray, mags: np.ndarray) -> float:
-    """librosa.estimate_tuning(y=harmonic, bins_per_octave=36) from gathered peaks."""
-    import librosa
+    """librosa.estimate_tuning(y=harmonic, bins_per_octave=36) from gathered peaks: the
+    pitch_tuning of the peaks at least as strong as their median."""
+    from .audio_dsp import pitch_tuning
 
     if pitches.size == 0:
         return 0.0
     selected = pitches[mags >= np.median(mags)]
-    return float(librosa.pitch_tuning(selected, resolution=0.01, bins_per_octave=36))
+    return pitch_tuning(selected, resolution=0.01, bins_per_octave=36)
 
 
 # --- beats and frame rates -----------------------------------------------------------------
