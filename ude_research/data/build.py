@@ -90,19 +90,6 @@ def _pair_worker(args):
         return name, None, one_line(f"{type(e).__name__}: {e}")
 
 
-def _warm_up_audio_features() -> None:
-    """Compute the audio features of a short song once here, before the workers start.
-    librosa's numba functions compile on first use and cache to disk; two workers compiling
-    into an empty cache at once can load each other's half-written files and crash."""
-    from ude_core.conditions.audio import SAMPLE_RATE, audio_features
-    from ude_research.data.music_synth import synthesize
-
-    from ude_research.data.music_synth import SAMPLE_RATE as SYNTH_RATE
-
-    assert SYNTH_RATE == SAMPLE_RATE  # the synthesizer renders at the features' rate
-    audio_features(synthesize(4.0, bpm=120.0, seed=0).samples)
-
-
 def _is_dance(spec: SourceClip) -> bool:
     if spec.source == "bandai":
         return spec.labels["content"].startswith("dance")
@@ -228,7 +215,6 @@ def _build(cfg, out, specs, notes, t_start, log):
         picks = sorted(rng.permutation(len(rhythmic))[:cfg.music_rhythmic])
         jobs += [(rhythmic[i][0], rhythmic[i][1], 0, rhythmic[i][3]) for i in picks]
         log(f"pairing {len(jobs)} motions with synthetic music ...")
-        _warm_up_audio_features()
         args = [(f"{n}_music{v}", m, (cfg.seed * 1_000_003 + zlib.crc32(f"{n}/{v}".encode())) % 2 ** 31,
                  cfg.music_spread) for n, m, v, _ in jobs]
         audio_offset = 0
