@@ -36,10 +36,11 @@ class TextCache:
     def __init__(self, encoder):
         self.encoder, self.store = encoder, {}
 
-    def _fill(self, texts):
-        missing = sorted({t for t in texts if t not in self.store})
-        for i in range(0, len(missing), 64):
-            part = missing[i:i + 64]
+    def _fill(self, texts, batch: int = 128):
+        # by length, so that a batch pads little: tens of thousands of texts take minutes
+        missing = sorted({t for t in texts if t not in self.store}, key=lambda t: (len(t), t))
+        for i in range(0, len(missing), batch):
+            part = missing[i:i + batch]
             hidden, mask = self.encoder.encode(part)
             for j, t in enumerate(part):
                 self.store[t] = hidden[j, : int(mask[j].sum())].half().cpu()
@@ -150,7 +151,18 @@ class UTTStage:
         clips = [i for i in self.pools["train", "text"] if not ds.clips[i].has_audio]
         if not clips or self.texts is None:
             raise UDEError("utt.retrieval needs train clips with texts")
+        # encoding every text takes minutes on a CPU: a resume reuses the index while the
+        # dataset, the tokens and the text encoder stay the same
+        cache = self.run.out / "train" / "retrieval.npz"
+        with np.load(self.run.out / "train" / "tokens.npz", allow_pickle=False) as z:
+            key = f"{z['key']}:{self.run.cfg.text_encoder}:{r}:{len(clips)}"
+        if cache.is_file():
+            with np.load(cache, allow_pickle=False) as z:
+                if str(z["key"]) == key:
+                    return RetrievalIndex(*(torch.from_numpy(z[k]) for k in ("embeddings", "tokens", "lengths",
+                                                                           "groups")))
         say(self.run, f"retrieval index: encoding the texts of {len(clips)} train clips")
+        self.texts.sentences([t for ci in clips for t in ds.clips[ci].texts if t.strip()])  # full batches
         emb, tokens, lengths = [], torch.zeros(len(clips), r, dtype=torch.long), []
         for k, ci in enumerate(clips):
             texts = [t for t in ds.clips[ci].texts if t.strip()]
@@ -159,8 +171,15 @@ class UTTStage:
             t = self.tok.tokens[self.tok.table[row, 2]:self.tok.table[row, 2] + self.tok.table[row, 3]][:r]
             tokens[k, :len(t)] = torch.from_numpy(np.asarray(t, np.int64))
             lengths.append(len(t))
-        return RetrievalIndex(torch.stack(emb), tokens, torch.tensor(lengths),
-                              torch.tensor([self.group[ci] for ci in clips]))
+        index = RetrievalIndex(torch.stack(emb), tokens, torch.tensor(lengths),
+                               torch.tensor([self.group[ci] for ci in clips]))
+        if self.run.dist.main:
+            from ude_core.errors import atomic_output
+
+            with atomic_output(cache) as tmp, open(tmp, "wb") as f:
+                np.savez(f, key=np.array(key), **{k: getattr(index, k).numpy() for k in
+                                                  ("embeddings", "tokens", "lengths", "groups")})
+        return index
 
     def _retrieved(self, texts: list[str], clip_ids: list[int], keep):
         """Retrieved tokens for the windows' texts, never from the window's own clip."""
