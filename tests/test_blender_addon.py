@@ -14,7 +14,7 @@ bpy = pytest.importorskip("bpy")
 
 import ude_blender  # noqa: E402
 from ude_blender import apply as ap
-from ude_blender import blender_rig, keys, ops
+from ude_blender import blender_rig, keys, ops, props
 from ude_blender.pure import rig_retarget as retarget, timeline
 
 
@@ -238,14 +238,14 @@ def test_mapping_table_detect_save_and_load(fake, monkeypatch, tmp_path):
     arm = tb.mixamo_apose(prefix="")
     scene.ude.target = arm
     assert bpy.ops.ude.detect_mapping() == {"FINISHED"}
-    table = arm.ude_rig.as_dict()
+    table = props.rig_bones(arm.ude_rig)
     assert arm.ude_rig.preset == "mixamo" and table["L_Shoulder"] == "LeftArm" and len(table) == 22
     arm.ude_rig.bones["L_Wrist"].bone = ""  # the user drops a joint
     bpy.ops.ude.save_preset(name="No Hands")
     assert (tmp_path / "rig_presets" / "no_hands.json").is_file()
-    arm.ude_rig.fill({})
+    props.fill_rig(arm.ude_rig, {})
     bpy.ops.ude.load_preset(preset="no_hands")
-    assert "L_Wrist" not in arm.ude_rig.as_dict() and arm.ude_rig.as_dict()["Pelvis"] == "Hips"
+    assert "L_Wrist" not in props.rig_bones(arm.ude_rig) and props.rig_bones(arm.ude_rig)["Pelvis"] == "Hips"
     # the edited table is what Generate uses
     add_text(scene, seconds=1.0)
     bpy.ops.ude.generate()

@@ -21,6 +21,8 @@ from ude_blender import keys, sequencer
 
 from test_blender_support import addon, fake  # noqa: E402,F401  (shared fixtures)
 
+pytestmark = tb.needs_sound
+
 
 @pytest.fixture(scope="module")
 def song(tmp_path_factory):
@@ -39,7 +41,7 @@ def click_frame(scene, path):
 
 def add_strip(scene, song, frame_start=100, final_start=None, final_end=None, offset=0.0):
     ed = scene.sequence_editor_create()
-    strip = ed.strips.new_sound("song", song, 1, frame_start)
+    strip = tb.strips(ed).new_sound("song", song, 1, frame_start)
     if final_start is not None:
         strip.frame_final_start = final_start
     if final_end is not None:
@@ -134,7 +136,11 @@ def test_bad_strips_get_a_clear_error(fake, song, tmp_path, problem, match):
     elif problem == "relative":
         strip.sound.filepath = "//song.wav"
     elif problem == "not_sound":
-        scene.sequence_editor.strips.new_effect("color", "COLOR", 2, frame_start=1, length=10)
+        new_effect = tb.strips(scene.sequence_editor).new_effect
+        try:  # 5.0 takes a length; 4.2-4.5 a frame_end
+            new_effect("color", "COLOR", 2, frame_start=1, length=10)
+        except TypeError:
+            new_effect("color", "COLOR", 2, frame_start=1, frame_end=11)
     item = scene.ude.segments.add()
     item.kind, item.source = "AUDIO", "STRIP"
     item.strip = {"not_sound": "color", "no_strip": "nope"}.get(problem, "song")

@@ -36,6 +36,7 @@ def reopen(path):
     return bpy.context.scene
 
 
+@tb.needs_sound
 def test_text_then_audio_to_blend_reopens_with_animation_and_music(fake, song, tmp_path, capsys):
     out = tmp_path / "wave.blend"
     rc = batch.main(["--text", "a person waves", "--seconds", "1", "--audio", song, "--start", "1.5",
@@ -49,7 +50,7 @@ def test_text_then_audio_to_blend_reopens_with_animation_and_music(fake, song, t
     frames = [k.co[0] for k in keys.action_fcurves(action)[0].keyframe_points]
     # 1 s of text + 1.5 s of audio (rounded down to 4 motion frames: 1.4 s) at 25 fps
     assert (frames[0], frames[-1]) == (1, 60) and (scene.frame_start, scene.frame_end) == (1, 60)
-    (strip,) = [s for s in scene.sequence_editor.strips_all if s.type == "SOUND"]
+    (strip,) = [s for s in tb.strips_all(scene.sequence_editor) if s.type == "SOUND"]
     assert strip.frame_final_start == 26 and strip.frame_final_end == 26 + 35  # where the audio part is
     assert (strip.frame_final_start - strip.frame_start) / 25 - strip.sound_offset == pytest.approx(1.5)
     assert os.path.samefile(bpy.path.abspath(strip.sound.filepath), song)
@@ -81,6 +82,7 @@ def _import_back(path: Path, fps: int):
     return arm, arm.animation_data.action, scene
 
 
+@tb.needs_sound
 def test_exports_through_blenders_exporters(fake, song, tmp_path):
     outs = [tmp_path / n for n in ("m.fbx", "m.glb", "m.bvh")]
     args = ["--text", "a person jumps", "--seconds", "0.4", "--audio", song, "--end", "0.4", "--fps", "20"]
@@ -136,6 +138,7 @@ def test_rig_from_a_blend_file(fake, tmp_path):
     assert r == batch.EXIT_USER_ERROR and not (tmp_path / "no.blend").exists()
 
 
+@tb.needs_sound
 def test_job_file_in_shards(fake, song, tmp_path):
     (tmp_path / "jobs.toml").write_text(f"""
 seed = 7
@@ -167,7 +170,7 @@ seconds = 0.6
     assert (tmp_path / "a.blend").is_file() and (tmp_path / "c.npz").is_file()
     assert all(options.seed == 7 for _, options in fake.calls) and len(fake.calls) == 3
     scene = reopen(tmp_path / "b.blend")
-    assert len([s for s in scene.sequence_editor.strips_all if s.type == "SOUND"]) == 1
+    assert len([s for s in tb.strips_all(scene.sequence_editor) if s.type == "SOUND"]) == 1
 
 
 @pytest.mark.parametrize("args,match", [
@@ -208,19 +211,22 @@ def test_module_runs_headless_as_a_command(tmp_path):
 
 
 def test_real_engine_end_to_end_with_a_preview_render(tmp_path, song):
-    """A real (untrained) model bundle, text then audio, a .blend and a preview movie.
+    """A real (untrained) model bundle, text then audio, a .blend and a preview movie (text
+    alone where this bpy module cannot make sound strips: the 4.2 one).
 
     In its own process: a render loads Mesa's LLVM, after which a later import of triton
     (torch pulls it in for meta-device construction) would crash this test process.
     """
+    pytest.importorskip("torch", reason="the real engine needs torch")
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT)}
     model = tmp_path / "model"
     r = subprocess.run([sys.executable, "-m", "ude_core.cli", "init", str(model)], capture_output=True,
                        text=True, timeout=300, env=env)
     assert r.returncode == 0, f"ude init failed: {r.stderr.strip()[-300:]}"
     out, movie = tmp_path / "real.blend", tmp_path / "real.mp4"
-    r = subprocess.run([sys.executable, "-m", "ude_blender.batch", "--text", "a person waves", "--seconds", "1",
-                        "--audio", song, "--start", "2", "--end", "2.8", "--model", str(model), "--fps", "20",
+    segments = ["--seconds", "1", "--audio", song, "--start", "2", "--end", "2.8"] if tb.SOUND else ["--seconds", "1.8"]
+    r = subprocess.run([sys.executable, "-m", "ude_blender.batch", "--text", "a person waves", *segments,
+                        "--model", str(model), "--fps", "20",
                         "--out", str(out), "--render", str(movie), "--render-size", "64x48"],
                        capture_output=True, text=True, timeout=400, env=env)
     assert r.returncode == 0, r.stderr[-2000:]
@@ -228,7 +234,9 @@ def test_real_engine_end_to_end_with_a_preview_render(tmp_path, song):
     fc = keys.action_fcurves(bpy.data.objects["SMPL"].animation_data.action)[0]
     frames = np.array([k.co[0] for k in fc.keyframe_points])
     assert frames[0] == 1 and frames[-1] == 36 and scene.frame_end == 36  # 1 s text + 0.8 s audio at 20 fps
-    (strip,) = [s for s in scene.sequence_editor.strips_all if s.type == "SOUND"]
-    assert (strip.frame_final_start, strip.frame_final_end) == (21, 37)
     data = movie.read_bytes()
-    assert b"avc1" in data and b"mp4a" in data  # H.264 video with the AAC soundtrack
+    assert b"avc1" in data  # H.264 video
+    if tb.SOUND:
+        (strip,) = [s for s in tb.strips_all(scene.sequence_editor) if s.type == "SOUND"]
+        assert (strip.frame_final_start, strip.frame_final_end) == (21, 37)
+        assert b"mp4a" in data  # with the AAC soundtrack

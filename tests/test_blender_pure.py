@@ -363,6 +363,7 @@ def test_worker_cancel_stops_within_a_second():
 def test_engine_cancelled_counts_as_cancelled():
     """The engine's own Cancelled (pipeline and diffusion sampler) ends a task as cancelled;
     another exception that only shares the class name is an error like any other."""
+    pytest.importorskip("torch", reason="the diffusion sampler needs torch")
     from ude_blender.pure import engine
     from ude_core.errors import Cancelled
     from ude_core.models.diffusion import GaussianDiffusion

@@ -20,7 +20,7 @@ from ude_blender.pure import engine
 from ude_blender import keys, ops
 
 
-from test_blender_support import addon, fake  # noqa: E402,F401  (shared fixtures)
+from test_blender_support import addon, fake, relay  # noqa: E402,F401  (shared fixtures)
 
 
 def status():
@@ -212,7 +212,7 @@ def test_bones_renamed_while_generating(fake):
     assert "\n" not in status().error and snapshot(arm) == before
 
 
-def test_the_truncation_warning_reaches_the_user(fake, monkeypatch):
+def test_the_truncation_warning_reaches_the_user(fake, relay, monkeypatch):
     from ude_core.conditions import text as T
 
     real = fake.generate
@@ -282,6 +282,7 @@ def test_repeated_generations_do_not_grow_memory(addon, monkeypatch, tmp_path):
     is deleted again and the undo stack kept short: what is left to grow is a leak."""
     if not os.path.exists("/proc/self/statm"):
         pytest.skip("needs /proc to read the memory in use")
+    pytest.importorskip("torch", reason="the real engine needs torch (no CPU wheel for this Python here)")
     import test_reliability as tr
     from ude_core.conditions import text as T
     from ude_core.inference.pipeline import UDEPipeline

@@ -56,3 +56,31 @@ def test_generated_rigify_follows_smpl_through_its_fk_controls(rig, monkeypatch)
     err = tb.limb_errors(rig, deform.bones, motion, place.frames()[::6], place.times(24)[::6])
     print(f"\ngenerated Rigify (DEF bones): {len(err)} limb directions, max {err.max():.4f} deg")
     assert err.max() < 2.0
+
+
+def test_a_30_second_result_reaches_rigify_without_freezing_blender(rig, monkeypatch):
+    """Generate in its worker thread, the timer applying the result, measured on this main
+    thread: each progress tick under 50 ms, applying 30 s (720 frames at 24 fps) onto the
+    generated Rigify rig under 1 s, and pressing Generate itself short."""
+    import time
+
+    tb.use_fake_pipeline(monkeypatch, delay=1.0)
+    scene = bpy.context.scene
+    scene.render.fps = 24
+    scene.ude.segments.clear()
+    item = scene.ude.segments.add()
+    item.kind, item.prompt, item.seconds = "TEXT", "a person dances", 30.0
+    scene.ude.target, scene.ude.variations, scene.ude.nla = rig, 1, False
+    t0 = time.perf_counter()
+    assert bpy.ops.ude.generate(threaded=True) == {"FINISHED"}
+    pressed = time.perf_counter() - t0
+    ticks = tb.run_timer(ops._drain, timeout=60)
+    status = bpy.context.window_manager.ude_status
+    assert not status.error, status.error
+    progress, apply = ticks[:-1], ticks[-1]
+    fcs = keys.action_fcurves(rig.animation_data.action)
+    frames = max(len(fc.keyframe_points) for fc in fcs)
+    print(f"\nRigify, 30 s: pressing Generate {1000 * pressed:.0f} ms; {len(progress)} progress ticks, "
+          f"max {1000 * max(progress):.2f} ms; applying {frames} frames x {len(fcs)} curves {1000 * apply:.0f} ms")
+    assert frames == 720 + 1 or frames == 720
+    assert max(progress) < 0.05 and apply < 1.0

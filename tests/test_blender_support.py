@@ -22,6 +22,21 @@ from ude_core.motion.skeleton import JOINT_NAMES, PARENTS, pelvis_height  # noqa
 
 PARENTS_OR_SELF = [p if p >= 0 else 0 for p in PARENTS]
 
+# The bpy module of 4.2 is built without Audaspace (Blender 4.2 itself has it): no sound
+# strips can be made there, so the tests that need them skip, saying so.
+SOUND = bool(bpy.app.build_options.audaspace)
+needs_sound = pytest.mark.skipif(not SOUND, reason=f"this bpy {bpy.app.version_string} module is built "
+                                 "without Audaspace: it cannot make sound strips")
+
+
+def strips(editor):
+    """A sequence editor's top-level strips (4.4 renamed `sequences` to `strips`)."""
+    return editor.strips if hasattr(editor, "strips") else editor.sequences
+
+
+def strips_all(editor):
+    return editor.strips_all if hasattr(editor, "strips_all") else editor.sequences_all
+
 
 @pytest.fixture(scope="module")
 def addon():
@@ -50,6 +65,25 @@ def fake(addon, monkeypatch):
         bpy.app.timers.unregister(ops._drain)
 
 
+@pytest.fixture
+def relay(addon):
+    """The add-on's warnings relay in place for this test, as it is in Blender: pytest puts
+    the process's warning hooks and filters back after each test, so a module-scoped
+    registration done inside the first test does not last into the next."""
+    from ude_blender.pure import worker
+    import warnings
+
+    outer, previous, filters = warnings.showwarning, worker.RELAY._previous, warnings.filters[:]
+    if outer != worker.RELAY._show:
+        worker.RELAY._previous = outer
+        warnings.showwarning = worker.RELAY._show
+    warnings.filterwarnings("always", category=worker.errors.UDEWarning)
+    yield worker.RELAY
+    warnings.showwarning, worker.RELAY._previous = outer, previous
+    warnings.filters[:] = filters
+    warnings._filters_mutated()
+
+
 def drain(timeout=10.0):
     """Stand in for the add-on's timer (timers never fire in background mode)."""
     import time
@@ -62,6 +96,27 @@ def drain(timeout=10.0):
             return
         time.sleep(0.02)
     raise AssertionError("the job did not finish")
+
+
+def run_timer(callback, timeout=30.0) -> list[float]:
+    """Run a registered bpy.app.timers callback the way Blender's event loop does (the bpy
+    module never fires timers): call it, wait the seconds it returns, until it returns None,
+    then unregister it as Blender would. Returns how long each call took on this thread."""
+    import time
+
+    ticks = []
+    end = time.monotonic() + timeout
+    while bpy.app.timers.is_registered(callback):
+        if time.monotonic() > end:
+            raise AssertionError(f"{callback.__name__} still running after {timeout} s")
+        t0 = time.perf_counter()
+        interval = callback()
+        ticks.append(time.perf_counter() - t0)
+        if interval is None:
+            bpy.app.timers.unregister(callback)
+            break
+        time.sleep(interval)
+    return ticks
 
 
 def segment_frames(seg) -> int:

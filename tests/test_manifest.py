@@ -30,11 +30,12 @@ def _validate(path: Path) -> subprocess.CompletedProcess:
                           capture_output=True, text=True, timeout=120)
 
 
-def test_manifest_fields_cover_blender_42_to_50():
+def test_manifest_fields_cover_blender_42_to_52():
     m = tomllib.loads((ROOT / "blender_manifest.toml").read_text())
     assert m["schema_version"] == "1.0.0" and m["type"] == "add-on"
     assert m["blender_version_min"] == "4.2.0"
-    assert tuple(int(x) for x in m["blender_version_max"].split(".")) > (5, 0, 99)
+    # exactly the tested range (make test-blender): 4.2 LTS to every 5.2.x, nothing newer
+    assert tuple(int(x) for x in m["blender_version_max"].split(".")) == (5, 3, 0)
     assert len(m["tagline"]) <= 64 and m["tagline"][-1] not in ".!?"
     assert {"files", "network"} <= set(m["permissions"])
 

@@ -404,18 +404,18 @@ def main(argv: list[str] | None = None) -> int:
             return 0
         from .pure import engine
 
-        engine.keep_triton_out()
-        pipe = engine.load_pipeline(a.model) if not a.text_weights else \
-            engine.module("inference.pipeline").UDEPipeline.load(a.model, text_weights=a.text_weights)
+        with engine.keep_triton_out():  # renders load Mesa's LLVM between generations
+            pipe = engine.load_pipeline(a.model) if not a.text_weights else \
+                engine.module("inference.pipeline").UDEPipeline.load(a.model, text_weights=a.text_weights)
 
-        def progress(stage, fraction):
-            print(f"  {stage}: {100 * fraction:.0f}%", file=sys.stderr)
+            def progress(stage, fraction):
+                print(f"  {stage}: {100 * fraction:.0f}%", file=sys.stderr)
 
-        for task in tasks:
-            info = run_task(task, pipe, a.smpl_model, progress)
-            outs = [p for p in [task.blend, task.motion, task.render, *task.exports] if p]
-            print(f"{', '.join(outs)}: {info['object']}, frames {info['frames'][0]}-{info['frames'][1]}"
-                  + "".join(f"\n  warning: {w}" for w in info["warnings"]))
+            for task in tasks:
+                info = run_task(task, pipe, a.smpl_model, progress)
+                outs = [p for p in [task.blend, task.motion, task.render, *task.exports] if p]
+                print(f"{', '.join(outs)}: {info['object']}, frames {info['frames'][0]}-{info['frames'][1]}"
+                      + "".join(f"\n  warning: {w}" for w in info["warnings"]))
         return 0
     except UDEError as e:
         print(f"ude_blender.batch: error: {e}", file=sys.stderr)

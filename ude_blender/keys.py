@@ -1,8 +1,9 @@
 """Write retargeted channels into a new action, fast, and keep what was there before.
 
 Keys go in with `keyframe_points.add` + `foreach_set` (no keyframe_insert loops). Blender
-4.4 introduced slotted (layered) actions and 5.0 removed `Action.fcurves`, so on 4.4+ the
-curves live in layers[0].strips[0].channelbag(slot); 4.2/4.3 use action.fcurves.
+4.4 introduced slotted (layered) actions and 5.0 removed `Action.fcurves`, so where actions
+have slots the curves live in layers[0].strips[0].channelbag(slot); 4.2/4.3 (the legacy
+path, tested on bpy 4.2 by `make test-blender`) use action.fcurves.
 Nothing is ever overwritten: each generation is a new action with a fake user, and the
 action it replaces is stashed on the NLA, muted, the way Blender's own Stash does.
 """
@@ -12,7 +13,8 @@ from __future__ import annotations
 import bpy
 import numpy as np
 
-SLOTTED = bpy.app.version >= (4, 4, 0)
+# A feature check, not a version check: Action.slots exists from 4.4 (slotted actions).
+SLOTTED = "slots" in bpy.types.Action.bl_rna.properties
 STASH_TRACK = "[Action Stash]"
 _INTERPOLATION = {"CONSTANT": 0, "LINEAR": 1, "BEZIER": 2}
 

@@ -3,14 +3,17 @@
 Generate gathers and checks a Request on the main thread, then runs the engine in a
 worker thread (worker.Task); a bpy.app.timers callback drains the task's queue, shows its
 progress, and applies the result on the main thread. In background mode (the bpy module,
-`blender -b`) timers never fire, so the same operator runs the engine synchronously.
+`blender -b`) timers never fire, so the same operator runs the engine synchronously,
+unless asked for the thread (`threaded=True`: the tests then run the timer as Blender's
+event loop would, tests/test_blender_session.py).
 """
 
 from __future__ import annotations
 
 import os
+import time
 import traceback
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import bpy
 from bpy.app.handlers import persistent
@@ -18,7 +21,7 @@ from bpy.props import BoolProperty, EnumProperty, StringProperty
 
 from . import apply as ap
 from .pure import engine, mapping as mp, worker
-from . import prefs, sequencer
+from . import prefs, props, sequencer
 from .pure.engine import Options, Segment, UDEError
 from .pure.worker import Task, one_line, run_sync
 
@@ -38,7 +41,7 @@ def presets() -> list[mp.Preset]:
 def mapping_from_table(obj, all_presets=None) -> mp.Mapping | None:
     """The armature's own mapping table as a Mapping (None when the table is empty)."""
     rig = obj.ude_rig
-    bones = rig.as_dict()
+    bones = props.rig_bones(rig)
     if not bones:
         return None
     source = next((p for p in (all_presets or presets()) if p.key == rig.preset), None)
@@ -120,15 +123,15 @@ class Generated(list):
 
 
 def make_work(request: ap.Request):
+    """The engine's half of Generate, for a worker thread (or run_sync). Its warnings for the
+    user travel back through the task's queue (worker.RELAY), not in the result."""
     segments, options, model_dir = list(request.segments), request.options, request.model_dir or None
 
     def work(progress, cancelled):
         progress("loading model", 0.0)
         pipe = engine.pipeline(model_dir)
-        notes: list[str] = []
-        with engine.errors.user_warnings(notes.append):
-            motions = pipe.generate(segments, options, progress=progress, cancel=cancelled)
-        return Generated(motions, notes)
+        with engine.keep_triton_out():
+            return pipe.generate(segments, options, progress=progress, cancel=cancelled)
 
     return work
 
@@ -143,6 +146,7 @@ class Session:
     request: ap.Request | None = None
     stopping: Task | None = None  # a cancelled task whose thread has not ended yet
     closed: bool = False  # the file was closed while generating: say so once it is loaded
+    notes: list = field(default_factory=list)  # the running task's warnings, so far
     preload: Task | None = None  # the engine and model, loading since the panel first showed
 
     def busy(self) -> bool:
@@ -196,7 +200,7 @@ def finish(request: ap.Request, motions, status) -> ap.Result:
     obj = bpy.data.objects.get(result.object)
     scene = bpy.data.scenes.get(request.scene)
     if obj is not None and result.mapping is not None and len(obj.ude_rig.bones) == 0:
-        obj.ude_rig.fill(result.mapping.bones, result.mapping.root, result.mapping.preset)
+        props.fill_rig(obj.ude_rig, result.mapping.bones, result.mapping.root, result.mapping.preset)
     if obj is not None and result.created and scene is not None:
         scene.ude.target = obj  # the next Generate animates the same figure (a new action)
     status.info = summary(result)
@@ -218,12 +222,18 @@ def _end_task() -> ap.Request | None:
     return request
 
 
+def _on_warning(line: str) -> None:
+    SESSION.notes.append(line)
+
+
 def _on_progress(stage: str, fraction: float) -> None:
     status = _status()
     status.stage, status.progress = stage, fraction
 
 
 def _on_done(motions) -> None:
+    notes, SESSION.notes = SESSION.notes, []
+    motions = Generated(motions, notes)
     request, status = _end_task(), _status()
     try:
         with bpy.context.temp_override(**_window_override()):
@@ -257,7 +267,8 @@ def _drain():
     if SESSION.task is None:
         return None
     try:
-        interval = worker.drain(SESSION.task, _on_progress, _on_done, _on_error, _on_cancelled, POLL_SECONDS)
+        interval = worker.drain(SESSION.task, _on_progress, _on_done, _on_error, _on_cancelled, POLL_SECONDS,
+                                _on_warning)
     except Exception as e:  # noqa: BLE001
         traceback.print_exc()
         SESSION.task = SESSION.request = None
@@ -271,7 +282,7 @@ def _drain():
 def start(request: ap.Request, work) -> Task:
     status = _status()
     status.running, status.stage, status.progress, status.error, status.info = True, "starting", 0.0, "", ""
-    SESSION.request = request
+    SESSION.request, SESSION.notes = request, []
     SESSION.task = Task(work, "UDE generate").start()
     if not bpy.app.timers.is_registered(_drain):
         bpy.app.timers.register(_drain, first_interval=POLL_SECONDS)
@@ -316,7 +327,10 @@ class UDE_OT_generate(bpy.types.Operator):
     bl_options = {"REGISTER", "UNDO"}
 
     synchronous: BoolProperty(name="Synchronous", options={"HIDDEN", "SKIP_SAVE"},
-                              description="Run on the main thread (always so in background mode)")
+                              description="Run on the main thread (so by default in background mode)")
+    threaded: BoolProperty(name="Threaded", options={"HIDDEN", "SKIP_SAVE"},
+                           description="Run in a worker thread even in background mode, where timers "
+                                       "do not fire: the caller then calls the timer (tests do)")
 
     def execute(self, context):
         if SESSION.busy():
@@ -334,15 +348,16 @@ class UDE_OT_generate(bpy.types.Operator):
             self.report({"ERROR"}, status.error)
             return {"CANCELLED"}
         work = make_work(request)
-        if not (bpy.app.background or self.synchronous):
+        if self.threaded or not (bpy.app.background or self.synchronous):
             start(request, work)
             return {"FINISHED"}
 
         def progress(stage, fraction):
             status.stage, status.progress = str(stage), float(fraction)
 
+        notes: list[str] = []
         try:
-            motions = run_sync(work, progress)
+            motions = Generated(run_sync(work, progress, warn=notes.append), notes)
             result = finish(request, motions, status)
         except Exception as e:  # noqa: BLE001 - one line for the user, the traceback for bugs
             if not isinstance(e, UDEError):
@@ -459,7 +474,7 @@ class UDE_OT_detect_mapping(bpy.types.Operator):
         except UDEError as e:
             self.report({"ERROR"}, one_line(e))
             return {"CANCELLED"}
-        obj.ude_rig.fill(m.bones, m.root, m.preset)
+        props.fill_rig(obj.ude_rig, m.bones, m.root, m.preset)
         self.report({"INFO"}, f"{obj.name}: {len(m.bones)} joints found ({m.preset})")
         return {"FINISHED"}
 
@@ -493,7 +508,7 @@ class UDE_OT_load_preset(bpy.types.Operator):
             self.report({"ERROR"}, f"no preset {self.preset!r}")
             return {"CANCELLED"}
         m = mp.resolve(preset, obj.data.bones.keys())
-        obj.ude_rig.fill(m.bones, m.root, m.preset)
+        props.fill_rig(obj.ude_rig, m.bones, m.root, m.preset)
         self.report({"INFO"}, f"{preset.name}: {len(m.bones)} of {len(preset.bones)} bones found")
         return {"FINISHED"}
 
@@ -509,7 +524,7 @@ class UDE_OT_save_preset(bpy.types.Operator):
     @classmethod
     def poll(cls, context):
         obj = _target(context)
-        return obj is not None and bool(obj.ude_rig.as_dict())
+        return obj is not None and bool(props.rig_bones(obj.ude_rig))
 
     def invoke(self, context, event):
         return context.window_manager.invoke_props_dialog(self)
@@ -555,16 +570,30 @@ classes = (UDE_OT_generate, UDE_OT_cancel, UDE_OT_report, UDE_OT_segment_add, UD
            UDE_OT_create_smpl)
 
 
+STOP_SECONDS = 3.0  # how long disabling waits for the worker threads to end
+
+
 def register():
     for cls in classes:
         bpy.utils.register_class(cls)
-    bpy.app.handlers.load_pre.append(_on_load_pre)
-    bpy.app.handlers.load_post.append(_on_load_post)
+    for handlers, handler in ((bpy.app.handlers.load_pre, _on_load_pre), (bpy.app.handlers.load_post, _on_load_post)):
+        if handler not in handlers:
+            handlers.append(handler)
+    worker.RELAY.install()
 
 
 def unregister():
+    """Everything register() and Generate put in place goes: the threads are told to stop
+    and waited for (a model load cannot be interrupted inside torch: it ends by itself and
+    touches no bpy), the timer and the handlers removed, the warnings hook put back."""
+    tasks = [t for t in (SESSION.task, SESSION.stopping, SESSION.preload) if t is not None]
     cancel()
-    SESSION.preload = None  # a load still running ends by itself; a new session starts anew
+    end = time.monotonic() + STOP_SECONDS
+    for task in tasks:
+        task.stop(max(0.0, end - time.monotonic()))
+    SESSION.stopping = SESSION.preload = None  # a new session starts anew
+    SESSION.notes = []
+    worker.RELAY.uninstall()
     if bpy.app.timers.is_registered(_drain):
         bpy.app.timers.unregister(_drain)
     if _on_load_pre in bpy.app.handlers.load_pre:

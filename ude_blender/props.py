@@ -43,16 +43,21 @@ class UDE_PG_rig(bpy.types.PropertyGroup):
     root: StringProperty(name="Root Bone", description="Bone that carries root motion (empty: the Pelvis bone)")
     preset: StringProperty(name="Preset", description="Preset the mapping came from")
     active: IntProperty()
+    # No methods here: in the bpy 4.2 module a PropertyGroup holding a CollectionProperty
+    # and a Python method crashes the process at exit. rig_bones and fill_rig below.
 
-    def as_dict(self) -> dict[str, str]:
-        return {item.name: item.bone for item in self.bones if item.bone}
 
-    def fill(self, bones: dict[str, str], root: str = "", preset: str = ""):
-        self.bones.clear()
-        for joint in JOINTS:
-            item = self.bones.add()
-            item.name, item.bone = joint, bones.get(joint, "")
-        self.root, self.preset = root, preset
+def rig_bones(rig) -> dict[str, str]:
+    """An armature's mapping table (obj.ude_rig) as {SMPL joint: bone}."""
+    return {item.name: item.bone for item in rig.bones if item.bone}
+
+
+def fill_rig(rig, bones: dict[str, str], root: str = "", preset: str = "") -> None:
+    rig.bones.clear()
+    for joint in JOINTS:
+        item = rig.bones.add()
+        item.name, item.bone = joint, bones.get(joint, "")
+    rig.root, rig.preset = root, preset
 
 
 class UDE_PG_scene(bpy.types.PropertyGroup):

@@ -90,19 +90,19 @@ def load(path: str | Path) -> SMPLBody:
     file = find_model_file(path)
     from .engine import keep_triton_out
 
-    keep_triton_out()  # smplx brings torch in (see engine.keep_triton_out)
-    try:
-        import smplx
-        from smplx.utils import Struct
-    except ImportError:
-        raise UDEError("the skinned SMPL body needs the smplx package (install the dependencies "
-                       "from the add-on's preferences)") from None
-    data = read_model_file(file)
-    try:
-        model = smplx.SMPL(model_path=str(file), data_struct=Struct(**data))
-    except Exception as e:  # noqa: BLE001 - a broken or chumpy-era file is the user's input
-        raise UDEError(f"{file}: cannot read the SMPL model ({type(e).__name__}: {e}); files that "
-                       "need chumpy must be converted first (smplx's tools/clean_ch.py)") from None
+    with keep_triton_out():  # smplx brings torch in (see engine.keep_triton_out)
+        try:
+            import smplx
+            from smplx.utils import Struct
+        except ImportError:
+            raise UDEError("the skinned SMPL body needs the smplx package (install the dependencies "
+                           "from the add-on's preferences)") from None
+        data = read_model_file(file)
+        try:
+            model = smplx.SMPL(model_path=str(file), data_struct=Struct(**data))
+        except Exception as e:  # noqa: BLE001 - a broken or chumpy-era file is the user's input
+            raise UDEError(f"{file}: cannot read the SMPL model ({type(e).__name__}: {e}); files that "
+                           "need chumpy must be converted first (smplx's tools/clean_ch.py)") from None
     template = model.v_template.detach().cpu().numpy().astype(np.float64)
     regressor = model.J_regressor.detach().cpu().numpy().astype(np.float64)
     weights = model.lbs_weights.detach().cpu().numpy().astype(np.float64)
