@@ -203,6 +203,10 @@ def _share(values) -> float | None:
     return round(float(np.mean(v)), 3) if v else None
 
 
+def _norm(text: str) -> str:
+    return " ".join(text.lower().strip(" .!?").split())
+
+
 def summarise(rows: list[dict], kinds) -> dict:
     """Per kind: samples, pass share, read-back share, median and range of the value."""
     out = {}
@@ -256,6 +260,11 @@ def table(result: dict) -> str:
               f"overall: {o['samples']} samples, pass {o['pass_pooled']} pooled / {o['pass_mean_of_kinds']} "
               f"mean of kinds; read-back {o['read_back_pooled']} pooled / {o['read_back_mean_of_kinds']} "
               "mean of kinds"]
+    if "overall_unseen" in result:
+        u = result["overall_unseen"]
+        lines.append(f"prompts that are no training text: {u['samples']} samples, pass {u['pass_pooled']} pooled / "
+                     f"{u['pass_mean_of_kinds']} mean of kinds; read-back {u['read_back_pooled']} pooled; "
+                     f"speed order {result['speed_order_unseen']['all_pairs']}")
     so = result["speed_order"]
     lines.append("speed order: " + ", ".join(f"{k} {v}" for k, v in so.items() if k != "mean_speed")
                  + "; mean speed " + ", ".join(f"{k} {v}" for k, v in so["mean_speed"].items()))
@@ -299,6 +308,16 @@ def run(model=None, seeds: int = 3, seconds: float = 4.0, kinds=None, limit: int
     result = {"model": str(model or "built-in"), "seconds": seconds, "samples_per_prompt": seeds,
               "decoder": decoder, "prompts": sum(len(p) for p in prompts.values()),
               "kinds": per_kind, "overall": overall(rows, per_kind), "speed_order": speed_order(rows)}
+    if ds is not None:
+        # short commands ("walk", "run!") can coincide with a training text; the headline
+        # leaves those prompts out
+        seen = {_norm(t) for c in ds.split("train") for t in c.texts}
+        unseen = [r for r in rows if _norm(r["prompt"]) not in seen]
+        overlap = sorted({r["prompt"] for r in rows} - {r["prompt"] for r in unseen})
+        result["in_training_texts"] = overlap
+        result["overall_unseen"] = overall(unseen, summarise(unseen, prompts))
+        result["speed_order_unseen"] = speed_order(unseen)
+        notes.append(f"{len(overlap)} prompts are also training texts word for word; overall_unseen leaves them out")
     if ds is not None:
         real = real_rows(ds, list(prompts))
         score(real)
