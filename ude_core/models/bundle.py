@@ -7,7 +7,8 @@
     utt.safetensors      is asked for
     dmd.safetensors
     stats.safetensors    normalisation ("motion_mean"/"motion_std" of the frame features,
-                         "audio_mean"/"audio_std") and any other tensors
+                         "audio_mean"/"audio_std"), a retrieval index ("retrieval_*",
+                         conditions/retrieval.py) and any other tensors
     MODEL_CARD.md        what the model was trained on and under which licence
 
 Modules are rebuilt from config.json and their weights loaded strictly. Loading only
