@@ -194,3 +194,23 @@ def test_missing_index_and_a_prompt_the_model_cannot_take_are_clear_errors(tmp_p
     plain = UDEPipeline.load(init_bundle(tmp_path / "plain", default_config()))
     with pytest.raises(UDEError, match="cannot take a prompt on a music segment"):
         plain.generate([Segment("audio", path=str(song), prompt="dances")])
+
+
+def test_long_music_with_a_prompt_samples_the_same_tokens_cached_and_recomputed(tmp_path):
+    """Past one 8 s window the music's windows are encoded in batches: the prompt, the
+    retrieved clips and the beat slots must reach each of them as they do uncached."""
+    import soundfile as sf
+
+    from ude_core.inference.job import Options, Segment
+    from ude_core.inference.pipeline import UDEPipeline
+
+    sr = 22050
+    t = np.arange(int(sr * 12)) / sr
+    sf.write(tmp_path / "long.wav", 0.3 * np.sin(2 * np.pi * 330 * t) * (np.sin(2 * np.pi * 2.2 * t) > 0.6), sr)
+    pipe = UDEPipeline.load(bundle_with_additions(tmp_path / "m"))
+    seg = Segment("audio", path=str(tmp_path / "long.wav"), prompt="a person dances happily")
+    opts = Options(cleanup=False, beat_sync=False, audio_hop=4, seed=3)
+    fast = pipe.generate([seg], opts)[0].tokens
+    pipe.recompute = True
+    slow = pipe.generate([seg], opts)[0].tokens
+    assert len(fast) == 60 and np.array_equal(fast, slow)
