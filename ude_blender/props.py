@@ -29,8 +29,8 @@ class UDE_PG_segment(bpy.types.PropertyGroup):
     start: FloatProperty(name="Start", description="Seconds into the file", default=0.0, min=0.0)
     end: FloatProperty(name="End", description="Seconds into the file (0: to its end)", default=0.0, min=0.0)
     audio_prompt: StringProperty(name="Prompt", default="",
-                                 description="Optional: steer the music's motion, e.g. 'a robot dances stiffly' "
-                                             "or 'walks to the beat' (empty: the music alone, a dance)")
+                                 description="Optional: steer the music's motion, e.g. 'walks to the beat' "
+                                             "(for a model trained with music prompts; empty: the music alone)")
 
 
 class UDE_PG_bone(bpy.types.PropertyGroup):
