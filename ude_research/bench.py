@@ -221,12 +221,13 @@ def bench_model(pipe, opts: BenchOptions, song30: Path, say) -> dict:
         logging.disable(logging.NOTSET)
     r["text_encoder_load_and_first_call"] = round(time.perf_counter() - t, 3)
     timed("text_encoding", lambda: pipe.text_encoder.encode([PROMPT]))
-    glob, seq, mask = pipe._encode_text(PROMPT, 1)
+    glob, seq, mask, cond_kw = pipe._encode_text(PROMPT, 1)  # cond_kw: retrieved clips, if the model has them
     say(f"  text encoding {r['text_encoding']:.3f} s")
 
     def sample(cache):
         with torch.inference_mode():
-            return utt.sample(glob, seq, mask, n, generator=torch.Generator().manual_seed(0), use_cache=cache)
+            return utt.sample(glob, seq, mask, n, generator=torch.Generator().manual_seed(0), use_cache=cache,
+                              **cond_kw)
 
     cached = timed("utt_40_tokens_cached", lambda: sample(True))
     uncached = timed("utt_40_tokens_uncached", lambda: sample(False))
