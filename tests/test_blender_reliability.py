@@ -20,17 +20,7 @@ from ude_blender.pure import engine
 from ude_blender import keys, ops
 
 
-from test_blender_support import addon, fake, relay  # noqa: E402,F401  (shared fixtures)
-
-
-def status():
-    return bpy.context.window_manager.ude_status
-
-
-def add_text(scene, prompt="a person waves", seconds=1.0):
-    item = scene.ude.segments.add()
-    item.kind, item.prompt, item.seconds = "TEXT", prompt, seconds
-    return item
+from test_blender_support import add_text, addon, fake, relay, status  # noqa: E402,F401  (shared fixtures)
 
 
 drain = tb.drain

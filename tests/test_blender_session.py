@@ -21,19 +21,9 @@ import ude_blender  # noqa: E402
 from ude_blender import ops, prefs  # noqa: E402
 from ude_blender.pure import engine, worker  # noqa: E402
 
-from test_blender_support import addon, fake, relay  # noqa: E402,F401  (shared fixtures)
+from test_blender_support import add_text, addon, fake, relay, status  # noqa: E402,F401  (shared fixtures)
 
 TICK_LIMIT = 0.05  # main-thread work per timer tick while a generation runs
-
-
-def status():
-    return bpy.context.window_manager.ude_status
-
-
-def add_text(scene, prompt="a person waves", seconds=1.0):
-    item = scene.ude.segments.add()
-    item.kind, item.prompt, item.seconds = "TEXT", prompt, seconds
-    return item
 
 
 def ude_threads():

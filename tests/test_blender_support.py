@@ -29,6 +29,16 @@ needs_sound = pytest.mark.skipif(not SOUND, reason=f"this bpy {bpy.app.version_s
                                  "without Audaspace: it cannot make sound strips")
 
 
+def status():
+    return bpy.context.window_manager.ude_status
+
+
+def add_text(scene, prompt="a person waves", seconds=1.0):
+    item = scene.ude.segments.add()
+    item.kind, item.prompt, item.seconds = "TEXT", prompt, seconds
+    return item
+
+
 def strips(editor):
     """A sequence editor's top-level strips (4.4 renamed `sequences` to `strips`)."""
     return editor.strips if hasattr(editor, "strips") else editor.sequences

@@ -140,17 +140,23 @@ def evaluator_reader(evaluator_dir, ds, per_label: int | None = PROTOTYPE_TEXTS)
     `per_label` of its label's texts (None: all): the build writes ~42,000 distinct train
     texts, which take ~15 min to encode on two busy CPU cores, and the mean of a few
     hundred unit embeddings already points the same way."""
-    from ude_research.eval.retrieval_model import load_evaluator
-
-    ev = load_evaluator(evaluator_dir)
     by_label: dict[str, set] = {}
     for c in ds.split("train"):
         label = c.tags.get("content")
         if label and c.texts:
             by_label.setdefault(label, set()).update(c.texts)
-    labels = sorted(by_label)
-    if not labels:
+    if not by_label:
         raise SystemExit(f"follow_check: dataset {ds.root} has no training clip with a content label")
+    return prototype_reader(evaluator_dir, by_label, per_label)
+
+
+def prototype_reader(evaluator_dir, by_label: dict, per_label: int | None = None):
+    """`read(list of joints, fps) -> labels`: each motion read as the label whose texts'
+    mean evaluator embedding (at most `per_label` of them, a seeded choice) is nearest."""
+    from ude_research.eval.retrieval_model import load_evaluator
+
+    ev = load_evaluator(evaluator_dir)
+    labels = sorted(by_label)
     protos = []
     rng = np.random.default_rng(0)
     for label in labels:

@@ -309,27 +309,10 @@ def template_texts(per_label: int = 40, seed: int = 0) -> dict[str, list[str]]:
 
 
 def template_reader(evaluator_dir):
-    """follow_check.evaluator_reader's reading with prototypes from `template_texts`."""
-    from ude_research.eval import metrics
-    from ude_research.eval.retrieval_model import load_evaluator
+    """follow_check's reading with prototypes from `template_texts`."""
+    from ude_research.eval.follow_check import prototype_reader
 
-    ev = load_evaluator(evaluator_dir)
-    by_label = template_texts()
-    labels = sorted(by_label)
-    protos = []
-    for label in labels:
-        e = ev.encode_texts(by_label[label]).mean(0)
-        protos.append(e / np.linalg.norm(e))
-    protos = np.stack(protos)
-
-    def read(joints: list, fps: float) -> list[str]:
-        if not joints:
-            return []
-        emb = ev.encode_motions([metrics.canonical_joints(j) for j in joints], fps)
-        return [labels[i] for i in (emb @ protos.T).argmax(1)]
-
-    read.labels = labels
-    return read
+    return prototype_reader(evaluator_dir, template_texts())
 
 
 def make_reader(evaluator_dir, ds):
