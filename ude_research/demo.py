@@ -1,8 +1,9 @@
 """`make demo`: the main job on the built-in model, start to finish.
 
 Generates motion from a prompt, from a song (synthesised here, so the demo needs no
-files), and from the two chained; writes .npz and .bvh files into `demo_out/`, and a
-.blend with the animated SMPL rig when the bpy module is installed.
+files), and from the two chained; writes .npz and .bvh files into `demo_out/`, and, when
+the bpy module is installed, a .blend with the animated SMPL rig and a picture of each
+motion (demo_*.png, ude_research.pictures; `--pictures docs/images` writes the README's).
 """
 
 from __future__ import annotations
@@ -47,7 +48,7 @@ def _model(model: str | None, scratch: Path) -> tuple[str, bool]:
     return str(path), False
 
 
-def run(out: Path, model: str | None = None) -> list[Path]:
+def run(out: Path, model: str | None = None, pictures: Path | None = None) -> list[Path]:
     from ude_core.io.bvh import write_bvh
     from ude_core.inference.job import Options, Segment
     from ude_core.inference.pipeline import UDEPipeline
@@ -64,7 +65,7 @@ def run(out: Path, model: str | None = None) -> list[Path]:
         "text_then_music": [Segment("text", prompt="a person walks forward", seconds=4.0),
                             Segment("audio", path=str(song), start=2.0, end=10.0)],
     }
-    written = []
+    written, motions = [], {}
     for name, segments in jobs.items():
         t = time.perf_counter()
         (motion,) = pipe.generate(segments, Options(seed=0))
@@ -73,10 +74,12 @@ def run(out: Path, model: str | None = None) -> list[Path]:
         motion.save(npz)
         write_bvh(bvh, motion_to_bvh(motion))
         written += [npz, bvh]
+        motions[name] = motion
         print(f"{name}: {motion.seconds:.1f} s of motion in {took:.2f} s -> {npz.name}, {bvh.name}")
     blend = _blend(out, jobs["text_then_music"], model_dir)
     if blend:
         written.append(blend)
+        written += _pictures(pictures or out, jobs, motions, out)  # bpy is there too
     if not trained:
         print("note: train a model (docs/training.md) or install one to get real motion")
     return written
@@ -102,13 +105,29 @@ def _blend(out: Path, segments, model_dir: str) -> Path | None:
     return path
 
 
+def _pictures(folder: Path, jobs, motions, out: Path) -> list[Path]:
+    """A strip of frames of each motion (only called where bpy is importable)."""
+    from ude_research import pictures
+
+    t = time.perf_counter()
+    paths = []
+    for name, segments in jobs.items():
+        path = folder / f"demo_{name}.png"
+        pictures.render(out / f"{name}.npz", path, pictures.beat_times(motions[name], segments))
+        paths.append(path)
+    sizes = ", ".join(f"{p.name} {p.stat().st_size // 1024} KB" for p in paths)
+    print(f"pictures in {time.perf_counter() - t:.1f} s: {sizes} in {folder}")
+    return paths
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--out", default="demo_out")
     p.add_argument("--model")
+    p.add_argument("--pictures", help="folder for the pictures (default: --out)")
     a = p.parse_args(argv)
     try:
-        run(Path(a.out), a.model)
+        run(Path(a.out), a.model, Path(a.pictures) if a.pictures else None)
     except UDEError as e:
         print(f"demo: error: {e}", file=sys.stderr)
         return 2
