@@ -1,8 +1,9 @@
 """Shared helpers for the add-on's tests (a stand-in pipeline, test rigs), and their own checks.
 
-The stand-in pipeline keeps the engine's contract (ude_core.inference.pipeline.UDEPipeline.generate):
-20 fps Motions whose segments give [start, end, kind] in motion frames, a text segment
-lasting its seconds, an audio segment exactly (end - start) seconds rounded down to 4 frames.
+The stand-in pipeline keeps the engine's contract (ude_core.inference.pipeline.UDEPipeline.generate
+and .regenerate): 20 fps Motions whose segments give [start, end, kind] in motion frames, a
+text segment lasting its seconds, an audio segment exactly (end - start) seconds rounded down
+to 4 frames, and a provenance record; regenerate keeps the frames before its segment.
 """
 
 from __future__ import annotations
@@ -157,6 +158,7 @@ class FakePipeline:
     def __init__(self, delay: float = 0.0):
         self.delay = delay
         self.calls = []
+        self.regenerated = []
 
     def generate(self, segments, options, progress=None, cancel=None):
         import time
@@ -175,13 +177,40 @@ class FakePipeline:
                     time.sleep(0.02)
                     if cancel is not None and cancel():
                         raise Cancelled()
-            poses, trans = smooth_motion(sum(lengths), seed=options.seed + k)
-            starts = np.cumsum([0] + lengths)
-            segs = np.array([[starts[i], starts[i + 1], 0 if s.kind == "text" else 1]
-                             for i, s in enumerate(segments)])
-            motions.append(Motion(20.0, trans, poses, tokens=np.zeros(sum(lengths) // 4, dtype=np.int64),
-                                  segments=segs, texts=[s.prompt for s in segments]))
+            tokens = np.full(sum(lengths) // 4, options.seed + k, dtype=np.int64)
+            motions.append(self._motion(segments, lengths, tokens, options))
         return motions
+
+    def regenerate(self, previous_tokens, segments, index, options, seed=None, progress=None, cancel=None):
+        """As the engine's: the tokens before segment `index` kept, the rest drawn anew."""
+        self.regenerated.append((list(previous_tokens), list(segments), index, options, seed))
+        lengths = [segment_frames(s) for s in segments]
+        keep = sum(lengths[:index]) // 4
+        new_seed = options.seed + 1000 if seed is None else seed
+        tokens = np.concatenate([np.asarray(previous_tokens[:keep], dtype=np.int64),
+                                 np.full(sum(lengths) // 4 - keep, new_seed, dtype=np.int64)])
+        if progress is not None:
+            progress("sampling tokens", 0.5)
+        return self._motion(segments, lengths, tokens, options)
+
+    @staticmethod
+    def _motion(segments, lengths, tokens, options):
+        """Each token's 4 frames come from the smooth motion of the seed it holds: so a
+        chain's frames before a regenerated segment are exactly the earlier take's."""
+        poses, trans = np.zeros((sum(lengths), 24, 3)), np.zeros((sum(lengths), 3))
+        frame_seed = np.repeat(tokens, 4)
+        for seed in np.unique(tokens):
+            p, t = smooth_motion(sum(lengths), seed=int(seed))
+            poses[frame_seed == seed], trans[frame_seed == seed] = p[frame_seed == seed], t[frame_seed == seed]
+        starts = np.cumsum([0] + lengths)
+        segs = np.array([[starts[i], starts[i + 1], 0 if s.kind == "text" else 1] for i, s in enumerate(segments)])
+        m = Motion(20.0, trans, poses, tokens=tokens, segments=segs, texts=[s.prompt for s in segments])
+        m.provenance = {"model": {"name": "stand-in", "version": "0", "licence": "CC BY-NC 4.0"},
+                        "engine": {"version": "0.1.0"}, "seed": options.seed,
+                        "options": {"decoder": options.decoder, "steps": options.steps},
+                        "segments": [{"kind": s.kind, "prompt": s.prompt, "seconds": s.seconds, "path": s.path,
+                                      "start": s.start, "end": s.end} for s in segments]}
+        return m
 
 
 class Cancelled(UDEError):

@@ -17,7 +17,7 @@ import bpy
 import numpy as np
 
 from . import blender_rig, keys
-from .pure import mapping as mp, rig_retarget as retarget, timeline
+from .pure import mapping as mp, provenance, rig_retarget as retarget, takes, timeline
 from .pure.engine import MODEL_FPS, Options, Segment, UDEError
 from .sequencer import fps_of
 
@@ -40,6 +40,14 @@ class Request:
     frame_range: bool = True
     body: str = "STAND_IN"
     smpl_model: str = ""
+    take_number: int = 1  # the first new action is take vN (More Takes continues the count)
+    keep_before: tuple[int, int] | None = None  # (session_uid of a take's action, segment): Regenerate
+    source: str = ""  # a motion file applied instead of generated motion (its path)
+    take_seed: int | None = None  # the seed the take list shows (None: options.seed)
+
+    def stored(self) -> takes.StoredRequest:
+        return takes.StoredRequest(self.segments, self.options, self.anchors, self.labels, self.start_frame,
+                                   self.in_place, self.scale_root, self.nla, self.frame_range)
 
 
 @dataclass
@@ -151,15 +159,19 @@ def apply(request: Request, motions, context=None) -> Result:
         placements, total_keys, spent = [], 0, 0.0
         writers = []
         base = _action_name(request.labels)
+        source = _source_take(request)
         for i, motion in enumerate(motions):
             place = timeline.place_chain(motion.segments, motion.fps or MODEL_FPS, motion.num_frames, fps,
                                          list(request.anchors), request.start_frame)
             t0 = time.perf_counter()
-            name = base if len(motions) == 1 else f"{base} v{i + 1}"
+            name = takes.take_name(base, request.take_number + i, len(motions) == 1)
             writer, n = write_motion(obj, p, motion, place.frames(), place.times(fps), name,
                                      request.in_place, m.properties,
                                      plant=request.options.cleanup and request.scale_root)
             created_actions.append(writer.action)
+            if source is not None:  # Regenerate: the segments before it keep their keys exactly
+                keys.splice(writer.action, source, takes.boundary_frame(place.segments, request.keep_before[1]))
+            stamp(writer.action, motion, request, m, obj, request.take_number + i, i)
             spent += time.perf_counter() - t0
             total_keys += n
             writers.append(writer)
@@ -170,6 +182,7 @@ def apply(request: Request, motions, context=None) -> Result:
             keys.assign(writer)
             keys.stash(obj)
         keys.assign(writers[0])
+        show_provenance(obj, writers[0].action)
         place = placements[0]
         if request.nla and place.segments:
             keys.segment_strips(writers[0], place.segments, request.labels)
@@ -183,6 +196,47 @@ def apply(request: Request, motions, context=None) -> Result:
             _restore_animation(*saved)
         _remove(created_objects, created_actions)
         raise
+
+
+def _source_take(request: Request):
+    if request.keep_before is None:
+        return None
+    uid = request.keep_before[0]
+    action = next((a for a in bpy.data.actions if a.session_uid == uid), None)
+    if action is None:
+        raise UDEError("the take being regenerated was deleted meanwhile")
+    return action
+
+
+TOKENS, SEGMENT_FRAMES, REQUEST = "ude_tokens", "ude_segment_frames", "ude_request"
+
+
+def stamp(action, motion, request: Request, m: mp.Mapping, obj, number: int, sample: int) -> None:
+    """The action's provenance (custom properties) and what More Takes and Regenerate need:
+    the request, the motion's tokens and its segments' frames."""
+    addon = {"rig": obj.name, "mapping": m.preset, "take": number, "sample": sample + 1,
+             "samples": request.options.samples, "source": request.source}
+    if request.keep_before is not None:
+        addon["regenerated_segment"] = request.keep_before[1] + 1
+    doc = provenance.record(getattr(motion, "provenance", None), request.segments, request.options, addon)
+    for key, value in provenance.flat(doc).items():
+        action[key] = value
+    if not request.source:  # a motion file is no request to make more of
+        action[REQUEST] = takes.dump_request(request.stored())
+    if motion.tokens is not None and len(motion.tokens):
+        action[TOKENS] = [int(t) for t in np.asarray(motion.tokens).ravel()]
+    if motion.segments is not None and len(motion.segments):
+        action[SEGMENT_FRAMES] = [int(v) for v in np.asarray(motion.segments).ravel()]
+
+
+def show_provenance(obj, action) -> None:
+    """The object carries the provenance of the action it plays (FBX and glTF keep an
+    object's custom properties, not an action's): copied from the action, flat keys only."""
+    for key in [k for k in obj.keys() if k in provenance.KEYS]:
+        del obj[key]
+    for key in action.keys():
+        if key in provenance.KEYS:
+            obj[key] = action[key]
 
 
 def _animation_state(obj):

@@ -13,6 +13,8 @@ from __future__ import annotations
 import bpy
 import numpy as np
 
+from .pure.engine import UDEError
+
 # A feature check, not a version check: Action.slots exists from 4.4 (slotted actions).
 SLOTTED = "slots" in bpy.types.Action.bl_rna.properties
 STASH_TRACK = "[Action Stash]"
@@ -89,33 +91,107 @@ def _set_strip_slot(strip, slot):
             pass
 
 
+def stash_action(obj: bpy.types.Object, action: bpy.types.Action, slot=None) -> None:
+    """Put an action on a muted NLA track of its own, named as the action (kept, with a
+    fake user), the way Blender's Stash does."""
+    ad = obj.animation_data or obj.animation_data_create()
+    action.use_fake_user = True
+    track = ad.nla_tracks.new()
+    track.name = STASH_TRACK
+    start = int(np.floor(action.frame_range[0]))
+    strip = track.strips.new(action.name, start, action)
+    _set_strip_slot(strip, slot if slot is not None else object_slot(action))
+    track.mute = True
+
+
 def stash(obj: bpy.types.Object) -> bpy.types.Action | None:
     """Move the object's active action onto a muted NLA track (kept, with a fake user)."""
     ad = obj.animation_data
     if ad is None or ad.action is None:
         return None
     prev = ad.action
-    prev_slot = ad.action_slot if SLOTTED else None
-    prev.use_fake_user = True
-    track = ad.nla_tracks.new()
-    track.name = STASH_TRACK
-    start = int(np.floor(prev.frame_range[0]))
-    strip = track.strips.new(prev.name, start, prev)
-    _set_strip_slot(strip, prev_slot)
-    track.mute = True
+    stash_action(obj, prev, ad.action_slot if SLOTTED else None)
     ad.action = None
     return prev
 
 
+def on_nla(obj: bpy.types.Object, action: bpy.types.Action) -> bool:
+    """Whether one of the object's NLA strips holds the action (so it is kept there)."""
+    ad = obj.animation_data
+    return ad is not None and any(s.action == action for t in ad.nla_tracks for s in t.strips)
+
+
+def unstash(obj: bpy.types.Object, action: bpy.types.Action) -> None:
+    """Take the action's strips off the object's NLA; tracks left empty go too."""
+    ad = obj.animation_data
+    if ad is None:
+        return
+    for track in list(ad.nla_tracks):
+        for strip in [s for s in track.strips if s.action == action]:
+            track.strips.remove(strip)
+        if len(track.strips) == 0:
+            ad.nla_tracks.remove(track)
+
+
+def object_slot(action: bpy.types.Action):
+    """The action's first slot for objects (None on Blender without slots)."""
+    if not SLOTTED:
+        return None
+    return next((s for s in action.slots if s.target_id_type == "OBJECT"), None)
+
+
+def use_action(obj: bpy.types.Object, action: bpy.types.Action, slot=None) -> None:
+    """Make `action` the object's active one. The action it replaces is stashed unless the
+    NLA holds it already (a take seen before), so nothing is lost and nothing doubles."""
+    ad = obj.animation_data or obj.animation_data_create()
+    if ad.action is not None and ad.action != action and not on_nla(obj, ad.action):
+        stash(obj)
+    ad.action = action
+    if SLOTTED:
+        slot = slot if slot is not None else object_slot(action)
+        if slot is not None:
+            ad.action_slot = slot
+
+
 def assign(writer: ActionWriter) -> None:
     """Make the writer's action the object's active one, stashing any previous action."""
-    obj = writer.obj
-    ad = obj.animation_data or obj.animation_data_create()
-    if ad.action is not None and ad.action != writer.action:
-        stash(obj)
-    ad.action = writer.action
-    if SLOTTED:
-        ad.action_slot = writer.slot
+    use_action(writer.obj, writer.action, writer.slot)
+
+
+def read_keys(fc) -> np.ndarray:
+    """An F-curve's keys as (n, 2) frame, value."""
+    co = np.empty(2 * len(fc.keyframe_points), dtype=np.float32)
+    fc.keyframe_points.foreach_get("co", co)
+    return co.reshape(-1, 2)
+
+
+def _interpolations(fc) -> np.ndarray:
+    out = np.empty(len(fc.keyframe_points), dtype=np.int32)
+    fc.keyframe_points.foreach_get("interpolation", out)
+    return out
+
+
+def splice(new: bpy.types.Action, old: bpy.types.Action, boundary: float) -> None:
+    """Every F-curve of `new` takes the keys of the same curve of `old` before the boundary
+    frame, exactly (values and interpolation), and keeps its own from the boundary on."""
+    old_curves = {(f.data_path, f.array_index): f for f in action_fcurves(old)}
+    new_curves = action_fcurves(new)
+    missing = [f.data_path for f in new_curves if (f.data_path, f.array_index) not in old_curves]
+    if missing or len(new_curves) != len(old_curves):
+        raise UDEError(f"the take's channels differ ({(missing or ['one of its curves'])[0]}): was the bone "
+                       "mapping changed? Its earlier segments cannot be kept exactly")
+    for fc in new_curves:
+        was = old_curves[(fc.data_path, fc.array_index)]
+        before, after = read_keys(was), read_keys(fc)
+        keep_old, keep_new = before[:, 0] < boundary, after[:, 0] >= boundary
+        co = np.concatenate([before[keep_old], after[keep_new]])
+        kinds = np.concatenate([_interpolations(was)[keep_old], _interpolations(fc)[keep_new]])
+        points = fc.keyframe_points
+        points.clear()
+        points.add(len(co))
+        points.foreach_set("co", co.astype(np.float32).ravel())
+        points.foreach_set("interpolation", kinds)
+        fc.update()
 
 
 def segment_strips(writer: ActionWriter, ranges, names, track_name: str = "UDE segments"):

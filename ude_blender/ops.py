@@ -203,6 +203,10 @@ def finish(request: ap.Request, motions, status) -> ap.Result:
         props.fill_rig(obj.ude_rig, result.mapping.bones, result.mapping.root, result.mapping.preset)
     if obj is not None and result.created and scene is not None:
         scene.ude.target = obj  # the next Generate animates the same figure (a new action)
+    if obj is not None and not request.source:  # a motion file is no take of a generation
+        actions = [bpy.data.actions[name] for name in result.actions]
+        seed = request.options.seed if request.take_seed is None else request.take_seed
+        props.add_takes(obj.ude_takes, actions, seed, replace=request.take_number == 1 and not request.keep_before)
     status.info = summary(result)
     return result
 
@@ -333,42 +337,61 @@ class UDE_OT_generate(bpy.types.Operator):
                                        "do not fire: the caller then calls the timer (tests do)")
 
     def execute(self, context):
-        if SESSION.busy():
-            self.report({"ERROR"}, "a generation is already running: wait for it or cancel it")
+        if not ready(self, context):
             return {"CANCELLED"}
-        if SESSION.stopping is not None and SESSION.stopping.thread.is_alive():
-            self.report({"ERROR"}, "the cancelled generation is still stopping; try again in a moment")
-            return {"CANCELLED"}
-        status = context.window_manager.ude_status
-        status.error = status.info = ""
         try:
             request = build_request(context)
         except UDEError as e:
-            status.error = one_line(e)
-            self.report({"ERROR"}, status.error)
-            return {"CANCELLED"}
-        work = make_work(request)
-        if self.threaded or not (bpy.app.background or self.synchronous):
-            start(request, work)
-            return {"FINISHED"}
+            return fail(self, context, e)
+        return launch(self, context, request, make_work(request))
 
-        def progress(stage, fraction):
-            status.stage, status.progress = str(stage), float(fraction)
 
-        notes: list[str] = []
-        try:
-            motions = Generated(run_sync(work, progress, warn=notes.append), notes)
-            result = finish(request, motions, status)
-        except Exception as e:  # noqa: BLE001 - one line for the user, the traceback for bugs
-            if not isinstance(e, UDEError):
-                traceback.print_exc()
-            status.error = one_line(e)
-            self.report({"ERROR"}, status.error)
-            return {"CANCELLED"}
-        for w in result.warnings:
-            self.report({"WARNING"}, w)
-        self.report({"INFO"}, f"generated {result.last - result.first + 1} frames onto {result.object}")
+def ready(op, context) -> bool:
+    """Whether a new generation may start (none running or still stopping); clears the
+    status line for it. Reports why not."""
+    if SESSION.busy():
+        op.report({"ERROR"}, "a generation is already running: wait for it or cancel it")
+        return False
+    if SESSION.stopping is not None and SESSION.stopping.thread.is_alive():
+        op.report({"ERROR"}, "the cancelled generation is still stopping; try again in a moment")
+        return False
+    status = context.window_manager.ude_status
+    status.error = status.info = ""
+    return True
+
+
+def fail(op, context, e: BaseException) -> set[str]:
+    """One line for the user in the status and the report (the traceback only for bugs)."""
+    if not isinstance(e, UDEError):
+        traceback.print_exc()
+    status = context.window_manager.ude_status
+    status.error = one_line(e)
+    op.report({"ERROR"}, status.error)
+    return {"CANCELLED"}
+
+
+def launch(op, context, request: ap.Request, work) -> set[str]:
+    """Run the engine's half in the worker thread, its result applied by the timer; in
+    background mode (or asked to be synchronous) on this thread, unless op.threaded. The
+    operator needs the `threaded` and `synchronous` properties of Generate."""
+    if op.threaded or not (bpy.app.background or op.synchronous):
+        start(request, work)
         return {"FINISHED"}
+    status = context.window_manager.ude_status
+
+    def progress(stage, fraction):
+        status.stage, status.progress = str(stage), float(fraction)
+
+    notes: list[str] = []
+    try:
+        motions = Generated(run_sync(work, progress, warn=notes.append), notes)
+        result = finish(request, motions, status)
+    except Exception as e:  # noqa: BLE001 - one line for the user, the traceback for bugs
+        return fail(op, context, e)
+    for w in result.warnings:
+        op.report({"WARNING"}, w)
+    op.report({"INFO"}, f"generated {result.last - result.first + 1} frames onto {result.object}")
+    return {"FINISHED"}
 
 
 class UDE_OT_cancel(bpy.types.Operator):

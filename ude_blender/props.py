@@ -1,5 +1,5 @@
-"""Settings: per scene (what to generate), per armature (its bone mapping), per window
-manager (progress and errors, never saved)."""
+"""Settings: per scene (what to generate), per armature (its bone mapping and the takes of
+its last generation), per window manager (progress and errors, never saved)."""
 
 from __future__ import annotations
 
@@ -60,6 +60,37 @@ def fill_rig(rig, bones: dict[str, str], root: str = "", preset: str = "") -> No
     rig.root, rig.preset = root, preset
 
 
+class UDE_PG_take(bpy.types.PropertyGroup):
+    # `name` (inherited) is what the list shows; the action is held by pointer, so renaming
+    # the action in Blender keeps the take, and deleting it shows as an empty take.
+    action: PointerProperty(name="Action", type=bpy.types.Action)
+    seed: IntProperty(name="Seed", description="The seed this take was sampled with", min=0)
+
+
+class UDE_PG_takes(bpy.types.PropertyGroup):
+    """The takes of an armature's last generation (Object.ude_takes): saved with the
+    armature, so the list is there when the .blend is opened again."""
+
+    items: CollectionProperty(type=UDE_PG_take)
+    active: IntProperty(name="Take")
+    made: IntProperty(description="Takes made of this request so far (the next is v<made + 1>)")
+    next_seed: IntProperty(description="A seed no take of this request has used", min=0)
+
+
+def add_takes(takes, actions, seed: int, replace: bool) -> None:
+    """Put new actions in an armature's take list (replace: they are the whole list now,
+    takes of a new request). The first new one is the active row."""
+    if replace:
+        takes.items.clear()
+        takes.made = takes.next_seed = 0
+    for action in actions:
+        item = takes.items.add()
+        item.name, item.action, item.seed = action.name, action, seed
+    takes.made += len(actions)
+    takes.next_seed = max(takes.next_seed, seed + 1)
+    takes.active = len(takes.items) - len(actions)
+
+
 class UDE_PG_scene(bpy.types.PropertyGroup):
     target: PointerProperty(name="Armature", type=bpy.types.Object, poll=_is_armature,
                             description="Rig to animate (empty: create an SMPL armature)")
@@ -95,6 +126,9 @@ class UDE_PG_scene(bpy.types.PropertyGroup):
                       description="Also lay the action out as one NLA strip per segment")
     frame_range: BoolProperty(name="Set Frame Range", default=True,
                               description="Set the scene's frame range to the generated motion")
+    discard_takes: BoolProperty(name="Delete Others", default=True,
+                                description="Keep: delete the other takes' actions (off: they stay stashed "
+                                            "on the NLA, with their names)")
     body: EnumProperty(name="Body", description="Body of a newly created SMPL armature", items=[
         ("STAND_IN", "Stand-in", "A simple skinned figure"),
         ("SMPL", "SMPL Mesh", "The skinned SMPL mesh (needs your SMPL model file and smplx)"),
@@ -109,7 +143,7 @@ class UDE_PG_status(bpy.types.PropertyGroup):
     info: StringProperty()
 
 
-classes = (UDE_PG_segment, UDE_PG_bone, UDE_PG_rig, UDE_PG_scene, UDE_PG_status)
+classes = (UDE_PG_segment, UDE_PG_bone, UDE_PG_rig, UDE_PG_take, UDE_PG_takes, UDE_PG_scene, UDE_PG_status)
 
 
 def register():
@@ -117,11 +151,13 @@ def register():
         bpy.utils.register_class(cls)
     bpy.types.Scene.ude = PointerProperty(type=UDE_PG_scene)
     bpy.types.Object.ude_rig = PointerProperty(type=UDE_PG_rig)
+    bpy.types.Object.ude_takes = PointerProperty(type=UDE_PG_takes)
     bpy.types.WindowManager.ude_status = PointerProperty(type=UDE_PG_status)
 
 
 def unregister():
     del bpy.types.WindowManager.ude_status
+    del bpy.types.Object.ude_takes
     del bpy.types.Object.ude_rig
     del bpy.types.Scene.ude
     for cls in reversed(classes):

@@ -32,6 +32,21 @@ class UDE_UL_bones(bpy.types.UIList):
             split.prop(item, "bone", text="")
 
 
+class UDE_UL_takes(bpy.types.UIList):
+    def draw_item(self, context, layout, data, item, icon, active_data, active_prop, index=0, flt_flag=0):
+        obj = data.id_data
+        ad = obj.animation_data
+        playing = item.action is not None and ad is not None and ad.action == item.action
+        row = layout.row(align=True)
+        if item.action is None:
+            row.label(text=f"{item.name} (deleted)", icon="ERROR")
+            return
+        row.operator("ude.take_use", text="", icon="PLAY" if not playing else "RADIOBUT_ON",
+                     emboss=not playing).index = index
+        row.prop(item.action, "name", text="", emboss=False)
+        row.label(text=f"seed {item.seed}")
+
+
 def _wrapped(layout, text: str, icon: str = "NONE", width: int = 42):
     lines = textwrap.wrap(text, width) or [""]
     for i, line in enumerate(lines):
@@ -113,6 +128,37 @@ class UDE_PT_main(bpy.types.Panel):
             _wrapped(layout.column(), status.info, "INFO")
 
 
+class UDE_PT_takes(bpy.types.Panel):
+    bl_space_type = "VIEW_3D"
+    bl_region_type = "UI"
+    bl_category = "UDE"
+    bl_label = "Takes"
+    bl_parent_id = "UDE_PT_main"
+
+    @classmethod
+    def poll(cls, context):
+        t = context.scene.ude.target
+        return t is not None and t.type == "ARMATURE" and len(t.ude_takes.items) > 0
+
+    def draw(self, context):
+        layout = self.layout
+        s = context.scene.ude
+        takes = s.target.ude_takes
+        layout.template_list("UDE_UL_takes", "", takes, "items", takes, "active", rows=3)
+        busy = context.window_manager.ude_status.running
+        row = layout.row(align=True)
+        row.enabled = not busy
+        op = row.operator("ude.take_keep", icon="CHECKMARK", text="Keep")
+        op.index, op.discard_others = takes.active, s.discard_takes
+        row.prop(s, "discard_takes", text="Delete Others", toggle=True)
+        row = layout.row(align=True)
+        row.enabled = not busy
+        row.operator("ude.take_more", icon="ADD", text=f"{s.variations} More").count = s.variations
+        if len(s.segments) and 0 <= s.active_segment < len(s.segments):
+            row.operator("ude.segment_regenerate", icon="FILE_REFRESH",
+                         text=f"Redo Segment {s.active_segment + 1}").index = s.active_segment
+
+
 class UDE_PT_output(bpy.types.Panel):
     bl_space_type = "VIEW_3D"
     bl_region_type = "UI"
@@ -170,7 +216,7 @@ class UDE_PT_mapping(bpy.types.Panel):
         layout.prop_search(rig, "root", obj.data, "bones")
 
 
-classes = (UDE_UL_segments, UDE_UL_bones, UDE_PT_main, UDE_PT_output, UDE_PT_mapping)
+classes = (UDE_UL_segments, UDE_UL_bones, UDE_UL_takes, UDE_PT_main, UDE_PT_takes, UDE_PT_output, UDE_PT_mapping)
 
 
 def register():
