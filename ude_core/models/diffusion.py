@@ -84,11 +84,13 @@ class GaussianDiffusion:
 
     def training_loss(self, model_fn: ModelFn, x0: torch.Tensor, mask: torch.Tensor | None = None,
                       t: torch.Tensor | None = None, noise: torch.Tensor | None = None,
-                      generator=None, vel_weight: float = 0.0, weights: torch.Tensor | None = None) -> torch.Tensor:
+                      generator=None, vel_weight: float = 0.0, weights: torch.Tensor | None = None,
+                      x0_terms: Callable[[torch.Tensor], torch.Tensor] | None = None) -> torch.Tensor:
         """MSE against the noise, x0 or v, as `prediction` says; mask (B, T) True where a
         frame counts, weights (D,) per channel or None. vel_weight > 0 adds the MSE of the
         predicted x0's frame-to-frame differences (MDM's velocity loss), which a per-frame
-        loss leaves free: jitter."""
+        loss leaves free: jitter. x0_terms(x0_hat) adds any other loss on the predicted x0
+        (the trainer's foot terms)."""
         if t is None:
             t = self.sample_timesteps(x0.shape[0], generator, x0.device)
         if noise is None:
@@ -104,6 +106,8 @@ class GaussianDiffusion:
             x0_hat = self.eps_and_x0(out, x_t, t)[1]
             vel = (x0_hat.diff(dim=1) - x0.diff(dim=1)) ** 2 * w
             loss = loss + vel_weight * _masked_mean(vel, None if mask is None else mask[:, 1:] & mask[:, :-1])
+        if x0_terms is not None:
+            loss = loss + x0_terms(self.eps_and_x0(out, x_t, t)[1])
         return loss
 
     def eps_and_x0(self, out: torch.Tensor, x_t: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -1,4 +1,5 @@
-"""The DMD stage: the diffusion decoder on (tokens, frames) windows."""
+"""The DMD stage: the diffusion decoder on (tokens, frames) windows; with `dmd.foot_weight`
+in the config, the feet's contact and velocity terms (foot_loss.py) on its predicted x0."""
 
 from __future__ import annotations
 
@@ -32,9 +33,26 @@ class DMDStage:
         self.model = run.dist.wrap(self.dmd)
         self.modules = {"dmd": self.dmd}
         self.optimizers = {"dmd": make_optimizer(self.dmd, run.lr, run.opts.weight_decay)}
+        self.norm = tuple(torch.from_numpy(np.asarray(run.ds.stats[k], np.float32)).to(run.dist.device)
+                          for k in ("motion_mean", "motion_std"))
+        self.feet = {}
 
     def log_extra(self) -> dict:
-        return {}
+        out, self.feet = {k: float(v) for k, v in self.feet.items()}, {}
+        return out
+
+    def _foot_terms(self, x0, mask):
+        """x0_terms for the diffusion loss where the config asks for the feet's terms."""
+        weight = self.run.cfg.dmd.foot_weight
+        if weight <= 0:
+            return None
+        from ude_research.train.foot_loss import foot_loss
+
+        def terms(x0_hat):
+            extra, feet = foot_loss(x0_hat, x0, *self.norm, self.run.cfg.fps, weight, mask)
+            self.feet = {k: feet[k].detach() for k in ("foot_contact", "foot_vel")}
+            return extra
+        return terms
 
     def batch(self, rows):
         import torch
@@ -53,7 +71,8 @@ class DMDStage:
         run = self.run
         tokens, x0, mask = self.batch(pick_rows(self.tok, self.train_clips, run.opts.batch, run.rng, self.train_p))
         loss = self.diffusion.training_loss(lambda x_t, t: self.model(x_t, t, tokens), x0, mask,
-                                            vel_weight=run.cfg.dmd.vel_weight, weights=self.dmd.channel_weights)
+                                            vel_weight=run.cfg.dmd.vel_weight, weights=self.dmd.channel_weights,
+                                            x0_terms=self._foot_terms(x0, mask))
         optimizer_step(loss, self.dmd, self.optimizers["dmd"], run.opts.grad_clip)
         return {"loss": loss}
 

@@ -10,11 +10,11 @@ STAGE_LR = {"vq": 2e-4, "utt": 2e-4, "dmd": 1e-4}
 VQ_WINDOW = 64
 EXIT_STOPPED = 75  # EX_TEMPFAIL: stopped early with a checkpoint; run again to resume
 COLUMNS = {
-    "vq": ["loss", "rec", "vel", "codebook", "commit", "usage", "perplexity", "restarted",
-           "val_loss", "val_rec", "val_usage"],
+    "vq": ["loss", "rec", "vel", "codebook", "commit", "foot_contact", "foot_vel", "usage", "perplexity",
+           "restarted", "val_loss", "val_rec", "val_usage", "val_foot_contact"],
     "utt": ["loss", "ce_text", "acc_text", "ce_audio", "acc_audio", "adv_g", "adv_d",
             "val_ce_text", "val_acc_text", "val_ce_audio", "val_acc_audio"],
-    "dmd": ["loss", "val_loss"],
+    "dmd": ["loss", "foot_contact", "foot_vel", "val_loss"],
 }
 
 
@@ -54,13 +54,14 @@ class TrainOptions:
     stop_after: int | None = None    # stop cleanly after this many steps of this run, like time_limit
     init: str | None = None          # fine-tuning: a fresh stage starts from this bundle's weights
     balance: float = 0.0             # clips drawn with weight (clips in their stratum) ** -balance
+    decoder_only: bool = False       # vq: train the decoder alone; the encoder and codebook, so the tokens, stay
 
 
 # The options that shape what a run learns; state.json keeps them so that a bundle can say how
 # it was made and a resume with other ones is pointed out (device, paths, logging are left out).
 RECIPE = ("steps", "batch", "lr", "warmup", "schedule", "window", "seed", "adv", "adv_start",
           "audio_ratio", "audio_batch", "token_stride", "restart_every", "grad_clip",
-          "weight_decay", "init", "balance")
+          "weight_decay", "init", "balance", "decoder_only")
 
 
 def recipe(opts: TrainOptions) -> dict:

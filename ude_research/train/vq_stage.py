@@ -1,4 +1,10 @@
-"""The VQ stage: the motion codebook (MQ) on random windows."""
+"""The VQ stage: the motion codebook (MQ) on random windows.
+
+With `vq.foot_weight` in the config the decoder also learns the feet's contact and velocity
+terms (foot_loss.py). `--decoder-only` (with `--init`) trains the decoder alone: the encoder
+and the codebook stay as they were, so every token, and the UTT and DMD trained on them,
+stay valid, and the decoder learns to turn the same tokens into feet that do not slide.
+"""
 
 from __future__ import annotations
 
@@ -28,9 +34,18 @@ class VQStage:
         self.p = stratum_weights(self.clips, run.opts.balance)
         torch.manual_seed(run.opts.seed)
         self.vq = build_module("vq", cfg).to(run.dist.device).train()
+        self.decoder_only = run.opts.decoder_only
+        if self.decoder_only:
+            if not run.opts.init:
+                raise UDEError("--decoder-only fine-tunes a trained VQ: give the bundle with --init")
+            for p in (*self.vq.encoder.parameters(), *self.vq.quantizer.parameters()):
+                p.requires_grad_(False)
         self.model = run.dist.wrap(self.vq)
         self.modules = {"vq": self.vq}
         self.optimizers = {"vq": make_optimizer(self.vq, run.lr, run.opts.weight_decay)}
+        self.foot_weight = cfg.vq.foot_weight
+        self.norm = tuple(torch.from_numpy(np.asarray(ds.stats[k], np.float32)).to(run.dist.device)
+                          for k in ("motion_mean", "motion_std"))
         self.counts = torch.zeros(cfg.codebook_size, device=run.dist.device)
         self.restarted = 0
 
@@ -52,13 +67,25 @@ class VQStage:
         run = self.run
         b = run.ds.sample(self.clips, run.opts.batch, run.window, run.rng, self.p)
         x = torch.from_numpy(b.motion).to(run.dist.device)
-        _, losses, idx = self.model(x)
-        optimizer_step(losses["loss"], self.vq, self.optimizers["vq"], run.opts.grad_clip)
+        recon, losses, idx = self.model(x)
+        loss = self._with_feet(recon, x, losses)
+        optimizer_step(loss, self.vq, self.optimizers["vq"], run.opts.grad_clip)
         self.counts += torch.bincount(idx.flatten(), minlength=self.counts.numel())
         every = run.opts.restart_every
-        if (fresh_start and step == 0) or (every > 0 and (step + 1) % every == 0):
+        if not self.decoder_only and ((fresh_start and step == 0) or (every > 0 and (step + 1) % every == 0)):
             self.restarted += self._restart(step)
         return {k: v for k, v in losses.items() if k in COLUMNS["vq"]}
+
+    def _with_feet(self, recon, x, losses: dict):
+        """The loss to minimise: the VQ's own, plus the feet's terms where the config asks
+        (added to `losses` for the log)."""
+        if self.foot_weight <= 0:
+            return losses["loss"]
+        from ude_research.train.foot_loss import foot_loss
+
+        extra, feet = foot_loss(recon, x, *self.norm, self.run.cfg.fps, self.foot_weight)
+        losses.update(foot_contact=feet["foot_contact"], foot_vel=feet["foot_vel"])
+        return losses["loss"] + extra
 
     def _restart(self, step: int) -> int:
         """Restart codes dead on every process: usage summed, rank 0 picks, codebook broadcast."""
@@ -97,17 +124,23 @@ class VQStage:
         if not self.val_clips:
             return {}
         self.vq.eval()
-        rec, loss, idx_all = [], [], []
+        from ude_research.train.foot_loss import foot_losses
+
+        rec, loss, feet, idx_all = [], [], [], []
         with torch.no_grad():
             for i in range(4):
                 b = run.ds.sample(self.val_clips, run.opts.batch, run.window, np.random.default_rng(1000 + i))
-                _, losses, idx = self.vq(torch.from_numpy(b.motion).to(run.dist.device))
+                x = torch.from_numpy(b.motion).to(run.dist.device)
+                recon, losses, idx = self.vq(x)
                 rec.append(float(losses["rec"]))
                 loss.append(float(losses["loss"]))
+                if run.cfg.frame_dim == 147:  # the feet are measured whatever the weight, to compare runs
+                    feet.append(float(foot_losses(recon, x, *self.norm, run.cfg.fps)["foot_contact"]))
                 idx_all.append(idx.flatten().cpu())
         self.vq.train()
         usage = codebook_usage(torch.cat(idx_all), run.cfg.codebook_size)["usage"]
-        return {"val_loss": float(np.mean(loss)), "val_rec": float(np.mean(rec)), "val_usage": usage}
+        out = {"val_loss": float(np.mean(loss)), "val_rec": float(np.mean(rec)), "val_usage": usage}
+        return out | ({"val_foot_contact": float(np.mean(feet))} if feet else {})
 
     def export(self) -> dict:
         return {"vq": self.vq}
