@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import os
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -18,6 +19,9 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 bpy = pytest.importorskip("bpy")
 
 from ude_core.errors import UDEError  # noqa: E402
+from ude_core.inference.chain import SegmentPlan  # noqa: E402
+from ude_core.inference.job import segment_seed  # noqa: E402
+from ude_core.inference.provenance import provenance_record  # noqa: E402
 from ude_core.motion.motion import Motion  # noqa: E402
 from ude_core.motion.skeleton import JOINT_NAMES, PARENTS, pelvis_height  # noqa: E402
 
@@ -154,6 +158,9 @@ def smooth_motion(frames: int, seed: int = 0, amplitude: float = 0.35) -> tuple[
     return poses, trans
 
 
+MODEL = {"name": "stand-in", "config": "default", "version": "sha256:0123456789abcdef", "licence": "CC BY-NC 4.0"}
+
+
 class FakePipeline:
     def __init__(self, delay: float = 0.0):
         self.delay = delay
@@ -178,12 +185,14 @@ class FakePipeline:
                     if cancel is not None and cancel():
                         raise Cancelled()
             tokens = np.full(sum(lengths) // 4, options.seed + k, dtype=np.int64)
-            motions.append(self._motion(segments, lengths, tokens, options))
+            motions.append(self._motion(segments, lengths, tokens, options, k))
         return motions
 
-    def regenerate(self, previous_tokens, segments, index, options, seed=None, progress=None, cancel=None):
+    def regenerate(self, previous_tokens, segments, index, options, seed=None, progress=None, cancel=None, *,
+                   previous_segments=None, take=0):
         """As the engine's: the tokens before segment `index` kept, the rest drawn anew."""
-        self.regenerated.append((list(previous_tokens), list(segments), index, options, seed))
+        self.regenerated.append((list(previous_tokens), list(segments), index, options, seed,
+                                 list(previous_segments or segments), take))
         lengths = [segment_frames(s) for s in segments]
         keep = sum(lengths[:index]) // 4
         new_seed = options.seed + 1000 if seed is None else seed
@@ -191,10 +200,13 @@ class FakePipeline:
                                  np.full(sum(lengths) // 4 - keep, new_seed, dtype=np.int64)])
         if progress is not None:
             progress("sampling tokens", 0.5)
-        return self._motion(segments, lengths, tokens, options)
+        if seed is not None:
+            segments = list(segments)
+            segments[index] = replace(segments[index], seed=seed)
+        return self._motion(segments, lengths, tokens, options, take, index)
 
     @staticmethod
-    def _motion(segments, lengths, tokens, options):
+    def _motion(segments, lengths, tokens, options, take=0, regenerated=None):
         """Each token's 4 frames come from the smooth motion of the seed it holds: so a
         chain's frames before a regenerated segment are exactly the earlier take's."""
         poses, trans = np.zeros((sum(lengths), 24, 3)), np.zeros((sum(lengths), 3))
@@ -205,11 +217,9 @@ class FakePipeline:
         starts = np.cumsum([0] + lengths)
         segs = np.array([[starts[i], starts[i + 1], 0 if s.kind == "text" else 1] for i, s in enumerate(segments)])
         m = Motion(20.0, trans, poses, tokens=tokens, segments=segs, texts=[s.prompt for s in segments])
-        m.provenance = {"model": {"name": "stand-in", "version": "0", "licence": "CC BY-NC 4.0"},
-                        "engine": {"version": "0.1.0"}, "seed": options.seed,
-                        "options": {"decoder": options.decoder, "steps": options.steps},
-                        "segments": [{"kind": s.kind, "prompt": s.prompt, "seconds": s.seconds, "path": s.path,
-                                      "start": s.start, "end": s.end} for s in segments]}
+        plans = [SegmentPlan(s, s.seed if s.seed is not None else segment_seed(options.seed, i), n, n // 4,
+                             s.start or 0.0, (s.end or 0.0)) for i, (s, n) in enumerate(zip(segments, lengths))]
+        m.provenance = provenance_record(MODEL, plans, options, take, fps=20.0, regenerated=regenerated)
         return m
 
 

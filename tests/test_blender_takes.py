@@ -148,9 +148,11 @@ def test_regenerate_keeps_the_earlier_segments_keys_exactly(fake):
     before = all_keys(source)
     scene.ude.segments[1].prompt = "a person waves with both hands"  # an edited prompt
     assert bpy.ops.ude.segment_regenerate(index=1, seed=9) == {"FINISHED"}, status().error
-    (tokens, segments, index, options, seed), = fake.regenerated
+    (tokens, segments, index, options, seed, previous, take), = fake.regenerated
     assert tokens == list(source["ude_tokens"]) and index == 1 and seed == 9
     assert [s.prompt for s in segments] == ["a person walks", "a person waves with both hands", "a person bows"]
+    assert [s.prompt for s in previous] == ["a person walks", "a person waves", "a person bows"]
+    assert take == 1 and options.samples == 2  # the second of two samples: the decoder's own seed
     new = arm.ude_takes.items[-1]
     assert arm.animation_data.action == new.action and new.seed == 9 and new.name.endswith("v3")
     after = all_keys(new.action)
@@ -167,6 +169,12 @@ def test_regenerate_keeps_the_earlier_segments_keys_exactly(fake):
     assert doc["blender"]["regenerated_segment"] == 2
     # the source take is untouched
     assert all(np.array_equal(all_keys(source)[c], before[c]) for c in before)
+    # the new take's segment 2 carries its seed: segment 3 of it regenerates without a word
+    assert bpy.ops.ude.segment_regenerate(index=2) == {"FINISHED"}, status().error
+    (_, _, index, _, seed, previous, _) = fake.regenerated[-1]
+    assert index == 2 and previous[1].seed == 9 and seed == 10  # a seed no take has used
+    third = all_keys(arm.ude_takes.items[-1].action)
+    assert all(np.array_equal(third[c][third[c][:, 0] < 49], after[c][after[c][:, 0] < 49]) for c in after)
 
 
 def test_regenerate_refuses_an_edited_earlier_segment(fake):

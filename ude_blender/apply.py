@@ -44,6 +44,7 @@ class Request:
     keep_before: tuple[int, int] | None = None  # (session_uid of a take's action, segment): Regenerate
     source: str = ""  # a motion file applied instead of generated motion (its path)
     take_seed: int | None = None  # the seed the take list shows (None: options.seed)
+    take_index: int = 0  # which of the options' samples the first motion is (Regenerate: the take's)
 
     def stored(self) -> takes.StoredRequest:
         return takes.StoredRequest(self.segments, self.options, self.anchors, self.labels, self.start_frame,
@@ -208,13 +209,14 @@ def _source_take(request: Request):
     return action
 
 
-TOKENS, SEGMENT_FRAMES, REQUEST = "ude_tokens", "ude_segment_frames", "ude_request"
+TOKENS, SEGMENT_FRAMES, REQUEST, SAMPLE = "ude_tokens", "ude_segment_frames", "ude_request", "ude_sample"
 
 
 def stamp(action, motion, request: Request, m: mp.Mapping, obj, number: int, sample: int) -> None:
     """The action's provenance (custom properties) and what More Takes and Regenerate need:
     the request, the motion's tokens and its segments' frames."""
-    addon = {"rig": obj.name, "mapping": m.preset, "take": number, "sample": sample + 1,
+    sample += request.take_index
+    addon = {"rig": obj.name, "mapping": m.preset, "take": number, "sample": sample,
              "samples": request.options.samples, "source": request.source}
     if request.keep_before is not None:
         addon["regenerated_segment"] = request.keep_before[1] + 1
@@ -223,6 +225,7 @@ def stamp(action, motion, request: Request, m: mp.Mapping, obj, number: int, sam
         action[key] = value
     if not request.source:  # a motion file is no request to make more of
         action[REQUEST] = takes.dump_request(request.stored())
+        action[SAMPLE] = sample
     if motion.tokens is not None and len(motion.tokens):
         action[TOKENS] = [int(t) for t in np.asarray(motion.tokens).ravel()]
     if motion.segments is not None and len(motion.segments):

@@ -283,13 +283,17 @@ def run_task(task: BatchJob, pipe, smpl_model: str = "", progress=None) -> dict:
 
 
 def _replace_from_temp(path: str, write) -> None:
-    """Write through a temporary folder beside `path`; move the file into place when done."""
+    """Write through a temporary folder beside `path`; move the file into place when done,
+    after the files written beside it (a .gltf's .bin)."""
     path = os.path.abspath(path)
     with tempfile.TemporaryDirectory(prefix=".ude-", dir=os.path.dirname(path)) as tmp:
         tmp_path = os.path.join(tmp, os.path.basename(path))
         write(tmp_path)
         if not os.path.isfile(tmp_path):
             raise UDEError(f"{path}: Blender wrote nothing")
+        for name in os.listdir(tmp):
+            if name != os.path.basename(path) and os.path.isfile(os.path.join(tmp, name)):
+                os.replace(os.path.join(tmp, name), os.path.join(os.path.dirname(path), name))
         os.replace(tmp_path, path)
 
 
@@ -320,12 +324,15 @@ def export(obj, scene, path: str) -> None:
 
     def write(p):
         if suffix == ".fbx":
+            # Custom properties carry the provenance: FBX keeps the object's (not the action's)
             bpy.ops.export_scene.fbx(filepath=p, use_selection=True, object_types={"ARMATURE", "MESH"},
                                      add_leaf_bones=False, bake_anim=True, bake_anim_use_all_actions=False,
-                                     bake_anim_use_nla_strips=False)
+                                     bake_anim_use_nla_strips=False, use_custom_props=True)
         elif suffix in (".glb", ".gltf"):
-            bpy.ops.export_scene.gltf(filepath=p, export_format="GLB" if suffix == ".glb" else "GLTF_EMBEDDED",
-                                      use_selection=True, export_animations=True)
+            # ... and glTF both the object's (node extras) and the action's (animation extras).
+            # (.gltf: its buffers in a .bin beside it; the embedded format is hidden since 4.2)
+            bpy.ops.export_scene.gltf(filepath=p, export_format="GLB" if suffix == ".glb" else "GLTF_SEPARATE",
+                                      use_selection=True, export_animations=True, export_extras=True)
         elif suffix == ".bvh":
             bpy.ops.export_anim.bvh(filepath=p, frame_start=scene.frame_start, frame_end=scene.frame_end)
         else:

@@ -11,7 +11,7 @@ request comes from the take's own action (`ude_request`), so all of this works a
 
 from __future__ import annotations
 
-from dataclasses import replace
+from dataclasses import dataclass, replace
 
 import bpy
 from bpy.props import BoolProperty, IntProperty
@@ -102,8 +102,20 @@ def more_request(context, obj, count: int) -> ap.Request:
     return request_for(context, obj, stored, tk.with_seed(stored.options, seed, count), take_number=_number(obj))
 
 
-def regenerate_request(context, obj, index: int, seed: int) -> tuple[ap.Request, list[int]]:
-    """The request that regenerates segment `index` of the take in use, and its tokens."""
+@dataclass(frozen=True)
+class Redo:
+    """What the engine's regenerate needs besides the new request: the take it starts from."""
+
+    tokens: tuple[int, ...]
+    previous: tuple  # the take's own segments
+    index: int
+    seed: int
+    take: int  # which of its generation's samples the take was (the diffusion decoder's seed)
+
+
+def regenerate_request(context, obj, index: int, seed: int) -> tuple[ap.Request, Redo]:
+    """The request that regenerates segment `index` of the take in use (the list's active
+    row), and what the engine needs of that take."""
     item = take_at(obj, obj.ude_takes.active)
     stored = stored_request(item.action)
     if not item.action.get(ap.TOKENS):
@@ -115,13 +127,15 @@ def regenerate_request(context, obj, index: int, seed: int) -> tuple[ap.Request,
     elif not 0 <= index < len(stored.segments):
         raise UDEError(f"segment {index + 1}: the take has {len(stored.segments)} segment(s)")
     seed = seed if seed >= 0 else obj.ude_takes.next_seed
-    stored = replace(stored, segments=chain[0], anchors=chain[1], labels=chain[2])
-    request = request_for(context, obj, stored, tk.with_seed(stored.options, stored.options.seed, 1),
-                          take_number=_number(obj), keep_before=(item.action.session_uid, index), take_seed=seed)
-    return request, [int(t) for t in item.action[ap.TOKENS]]
+    take = int(item.action.get(ap.SAMPLE, 0))
+    redo = Redo(tuple(int(t) for t in item.action[ap.TOKENS]), stored.segments, index, seed, take)
+    new = replace(stored, segments=tk.seeded(chain[0], index, seed), anchors=chain[1], labels=chain[2])
+    request = request_for(context, obj, new, stored.options, take_number=_number(obj),
+                          keep_before=(item.action.session_uid, index), take_seed=seed, take_index=take)
+    return request, redo
 
 
-def regenerate_work(request: ap.Request, tokens: list[int], index: int, seed: int):
+def regenerate_work(request: ap.Request, redo: Redo):
     """The engine's half of Regenerate Segment, for the worker thread (or run_sync)."""
     segments, options, model_dir = list(request.segments), request.options, request.model_dir or None
 
@@ -129,8 +143,9 @@ def regenerate_work(request: ap.Request, tokens: list[int], index: int, seed: in
         progress("loading model", 0.0)
         pipe = engine.pipeline(model_dir)
         with engine.keep_triton_out():
-            return [pipe.regenerate(tokens, segments, index, options, seed=seed, progress=progress,
-                                    cancel=cancelled)]
+            return [pipe.regenerate(list(redo.tokens), segments, redo.index, options, seed=redo.seed,
+                                    progress=progress, cancel=cancelled, previous_segments=list(redo.previous),
+                                    take=redo.take)]
 
     return work
 
@@ -215,11 +230,10 @@ class UDE_OT_segment_regenerate(_TakeOperator, bpy.types.Operator):
         if not ops.ready(self, context):
             return {"CANCELLED"}
         try:
-            request, tokens = regenerate_request(context, target(context), self.index, self.seed)
+            request, redo = regenerate_request(context, target(context), self.index, self.seed)
         except UDEError as e:
             return ops.fail(self, context, e)
-        work = regenerate_work(request, tokens, self.index, request.take_seed)
-        return ops.launch(self, context, request, work)
+        return ops.launch(self, context, request, regenerate_work(request, redo))
 
 
 classes = (UDE_OT_take_use, UDE_OT_take_keep, UDE_OT_take_more, UDE_OT_segment_regenerate)

@@ -68,10 +68,16 @@ def take_name(base: str, number: int, single: bool) -> str:
     return base if single and number == 1 else f"{base} v{number}"
 
 
+def _unseeded(seg: Segment) -> Segment:
+    return replace(seg, seed=None) if "seed" in _SEGMENT_FIELDS else seg
+
+
 def first_change(old: tuple[Segment, ...], new: tuple[Segment, ...]) -> int | None:
-    """The index of the first segment that differs between two chains (None: the same)."""
+    """The index of the first segment that differs between two chains (None: the same).
+    A segment's own seed does not count: the panel's segments carry none, a regenerated
+    take's segment its new one."""
     for i, (a, b) in enumerate(zip(old, new)):
-        if a != b:
+        if _unseeded(a) != _unseeded(b):
             return i
     return None if len(old) == len(new) else min(len(old), len(new))
 
@@ -99,6 +105,11 @@ def boundary_frame(segments: list[tuple[float, float]], index: int) -> float:
     if not 0 <= index < len(segments):
         raise UDEError(f"segment {index + 1}: the motion has {len(segments)} segment(s)")
     return float(math.ceil(segments[index][0] - 1e-6))
+
+
+def seeded(segments: tuple[Segment, ...], index: int, seed: int) -> tuple[Segment, ...]:
+    """The chain with segment `index` drawn from `seed` (what a regenerated take was made of)."""
+    return segments[:index] + (replace(segments[index], seed=int(seed)),) + segments[index + 1:]
 
 
 def with_seed(options: Options, seed: int, samples: int = 1) -> Options:
