@@ -147,8 +147,8 @@ def test_sync_span_accent_gives_a_steady_pace_to_motion_without_one():
 
 def test_pipeline_beat_sync_keeps_the_musics_length(pipe, song):
     segs = [Segment("text", prompt="a person waves", seconds=1.0), Segment("audio", path=str(song))]
-    (plain,) = pipe.generate(segs, Options(seed=3, beat_sync=False))
-    (synced,) = pipe.generate(segs, Options(seed=3))
+    (plain,) = pipe.generate(segs, Options(seed=3, beat_sync=False, beat_joins=False))
+    (synced,) = pipe.generate(segs, Options(seed=3, beat_joins=False))
     frames = int(10.5 * 60) // 12 * 4
     for m in (plain, synced):
         assert m.num_frames == 20 + frames

@@ -80,7 +80,8 @@ def test_chained_segments_carry_the_8_token_prefix(pipe, song, monkeypatch):
 
     monkeypatch.setattr(pipe.bundle.utt, "sample", spy)
     (m,) = pipe.generate([text(seconds=3.0), Segment("audio", path=str(song), start=0.5, end=4.5),
-                          text("someone walks backwards", seconds=2.0)], Options(seed=1, beat_sync=False))
+                          text("someone walks backwards", seconds=2.0)],
+                         Options(seed=1, beat_sync=False, beat_joins=False))
     assert m.segments.tolist() == [[0, 60, KIND_TEXT], [60, 140, KIND_AUDIO], [140, 180, KIND_TEXT]]
     assert seen[0].shape[1] == 0
     first, second = m.tokens[:15], m.tokens[15:35]

@@ -101,6 +101,18 @@ def load_audio(path: str | os.PathLike, start: float | None = None,
     return _check_samples(samples, path)
 
 
+def audio_duration(path: str | os.PathLike) -> float | None:
+    """Seconds of audio in a file, or None where libsndfile cannot read it (the other
+    decoders would have to decode the whole file to tell)."""
+    import soundfile as sf
+
+    try:
+        info = sf.info(str(path))
+    except Exception:  # noqa: BLE001  any file libsndfile cannot open: not known here
+        return None
+    return info.frames / info.samplerate if info.frames > 0 and info.samplerate > 0 else None
+
+
 def _frame_range(path: Path, start, end, total: int, sr: int) -> tuple[int, int]:
     duration = total / sr
     start = 0.0 if start is None else float(start)

@@ -17,6 +17,17 @@ A job file (TOML) is shared by `ude generate --job` and the add-on's headless ba
     start = 10.0
     end = 30.0
     prompt = "a happy person dances"   # optional: steers the dance (Options.prompt_weight)
+
+A segment may carry its own `seed`; without one it gets `segment_seed(seed, index)`, so that
+each segment draws from its own random stream. A job that regenerates one segment of an
+earlier motion names that motion's file and the segment (counted from 1):
+
+    [[jobs]]
+    from = "wave_then_dance.npz"   # its tokens, segments and options (its provenance)
+    regenerate = 2
+    seed = 7                 # the new seed of that segment
+    out = "wave_then_dance-2.npz"
+    # [[jobs.segments]] may follow: the chain with segment 2 edited (default: the file's)
 """
 
 from __future__ import annotations
@@ -31,6 +42,7 @@ from ..errors import UDEError, unknown_keys
 MAX_SECONDS = 30 * 60.0  # longer than any song we expect; beyond this is surely a typo
 MAX_JOB_BYTES = 1 << 20
 MAX_SEGMENTS = 1000
+MAX_SEED = 2 ** 63  # seeds are 0 .. 2**63 - 1 (torch.Generator.manual_seed's range)
 
 
 @dataclass(frozen=True)
@@ -41,8 +53,12 @@ class Segment:
     path: str = ""  # audio file
     start: float | None = None  # seconds into the audio file
     end: float | None = None
+    seed: int | None = None  # this segment's random stream; None: segment_seed(Options.seed, index)
 
     def validate(self, where: str = "segment") -> "Segment":
+        if self.seed is not None and (isinstance(self.seed, bool) or not isinstance(self.seed, int)
+                                      or not 0 <= self.seed < MAX_SEED):
+            raise UDEError(f"{where}: seed must be a whole number from 0 to 2**63 - 1, got {self.seed!r}")
         if self.kind == "text":
             if not self.prompt.strip():
                 raise UDEError(f"{where}: empty prompt")
@@ -91,13 +107,14 @@ class Options:
     beat_sync: bool = True  # music: the motion takes the music's tempo and lands on its beats (beatsync)
     beat_accent: float = 0.3  # with beat_sync: how much the motion eases into each beat (0: not at all)
     prompt_weight: float = 1.0  # a music segment's prompt: 0 ignores it, 1 as trained, more insists
+    beat_joins: bool = True  # a text segment next to music ends or starts on a beat of it (inference/chain.py)
 
     def validate(self) -> "Options":
         if self.decoder not in ("vq", "dmd"):
             raise UDEError(f"decoder must be 'vq' or 'dmd', got {self.decoder!r}")
         if not 1 <= self.samples <= 64:
             raise UDEError(f"samples must be between 1 and 64, got {self.samples}")
-        if not 0 <= self.seed < 2 ** 63:
+        if not 0 <= self.seed < MAX_SEED:
             raise UDEError(f"seed must be between 0 and 2**63 - 1, got {self.seed}")
         if self.steps is not None and not 1 <= self.steps <= 1000:
             raise UDEError(f"steps must be between 1 and 1000, got {self.steps}")
@@ -113,18 +130,46 @@ class Options:
             raise UDEError(f"beat_accent must be between 0 and {MAX_BEAT_ACCENT}, got {self.beat_accent}")
         if not (math.isfinite(self.prompt_weight) and 0 <= self.prompt_weight <= MAX_PROMPT_WEIGHT):
             raise UDEError(f"prompt_weight must be between 0 and {MAX_PROMPT_WEIGHT:g}, got {self.prompt_weight}")
-        for name in ("cleanup", "beat_sync"):
+        for name in ("cleanup", "beat_sync", "beat_joins"):
             if not isinstance(getattr(self, name), bool):
                 raise UDEError(f"{name} must be true or false, got {getattr(self, name)!r}")
         return self
 
 
+def _derived_seed(*words: int) -> int:
+    import numpy as np
+
+    return int(np.random.SeedSequence(words).generate_state(1, np.uint64)[0] >> np.uint64(1))
+
+
+def segment_seed(seed: int, index: int) -> int:
+    """The seed of segment `index` (from 0) of a job seeded `seed`: each segment draws from
+    its own stream, so drawing one segment again leaves the others' streams as they were."""
+    return _derived_seed(int(seed), 1, int(index))
+
+
+def decode_seed(seed: int, take: int) -> int:
+    """The diffusion decoder's seed for take `take` (from 0) of a job seeded `seed`: the
+    same for every chain of segments, so a take decodes the same wherever it is decoded."""
+    return _derived_seed(int(seed), 2, int(take))
+
+
+@dataclass(frozen=True)
+class Regenerate:
+    """Draw one segment of an earlier motion again (UDEPipeline.regenerate)."""
+
+    previous: str  # the earlier motion's .npz (tokens and provenance)
+    index: int  # the segment, from 0 (job files and the command line count from 1)
+    seed: int | None = None  # its new seed; None: its own
+
+
 @dataclass(frozen=True)
 class Job:
-    segments: tuple[Segment, ...]
+    segments: tuple[Segment, ...]  # empty in a regenerating job that keeps the earlier motion's
     options: Options = field(default_factory=Options)
     out: str = ""  # output file, relative paths resolved against the job file
     extra: dict = field(default_factory=dict)  # keys for other front ends (the add-on's batch)
+    regenerate: Regenerate | None = None
 
 
 _SEGMENT_KEYS = {f.name for f in fields(Segment)}
@@ -149,7 +194,7 @@ def _segment(raw, where: str, base: Path) -> Segment:
         raise UDEError(f"{where}: needs a kind ('text' or 'audio')")
     kw = {}
     for key, value in raw.items():
-        kind = str if key in ("kind", "prompt", "path") else float
+        kind = str if key in ("kind", "prompt", "path") else int if key == "seed" else float
         kw[key] = _typed(value, kind, f"{where}.{key}")
     seg = Segment(**kw)
     if seg.kind == "audio" and seg.path and not Path(seg.path).is_absolute():
@@ -161,7 +206,8 @@ def _options(raw: dict, defaults: Options, where: str) -> Options:
     kw = {}
     for key in _OPTION_KEYS & set(raw):
         kind = {"decoder": str, "temperature": float, "top_p": float, "cleanup": bool,
-                "beat_sync": bool, "beat_accent": float, "prompt_weight": float}.get(key, int)
+                "beat_sync": bool, "beat_accent": float, "prompt_weight": float,
+                "beat_joins": bool}.get(key, int)
         kw[key] = _typed(raw[key], kind, f"{where}.{key}")
     try:
         return replace(defaults, **kw).validate()
@@ -188,8 +234,9 @@ def parse_job_text(text: str, base: Path, name: str = "job") -> list[Job]:
         where = f"{name}: jobs[{i}]"
         if not isinstance(raw, dict):
             raise UDEError(f"{where} must be a table")
-        segs = raw.get("segments")
-        if not isinstance(segs, list) or not segs:
+        regen = _regenerate(raw, where, base)
+        segs = raw.get("segments", [] if regen else None)
+        if not isinstance(segs, list) or not (segs or regen):
             raise UDEError(f"{where}: needs at least one [[segments]] entry")
         if len(segs) > MAX_SEGMENTS:
             raise UDEError(f"{where}: {len(segs)} segments is more than the limit of {MAX_SEGMENTS}")
@@ -199,9 +246,30 @@ def parse_job_text(text: str, base: Path, name: str = "job") -> list[Job]:
             raise UDEError(f"{where}.out must be a string")
         if out and not Path(out).is_absolute():
             out = str(base / out)
-        extra = {k: v for k, v in raw.items() if k not in ("segments", "out") and k not in _OPTION_KEYS}
-        jobs.append(Job(segments, _options(raw, defaults, where), out, extra))
+        extra = {k: v for k, v in raw.items() if k not in _JOB_KEYS and k not in _OPTION_KEYS}
+        jobs.append(Job(segments, _options(raw, defaults, where), out, extra, regen))
     return jobs
+
+
+_JOB_KEYS = ("segments", "out", "from", "regenerate")
+
+
+def _regenerate(raw: dict, where: str, base: Path) -> Regenerate | None:
+    """A job's `from` and `regenerate` keys; its own `seed` is then the segment's new seed
+    (the other options are the earlier motion's)."""
+    if "from" not in raw and "regenerate" not in raw:
+        return None
+    if "from" not in raw or "regenerate" not in raw:
+        raise UDEError(f"{where}: `from` (the earlier motion) and `regenerate` (its segment, from 1) go together")
+    previous = _typed(raw["from"], str, f"{where}.from")
+    index = _typed(raw["regenerate"], int, f"{where}.regenerate")
+    if index < 1:
+        raise UDEError(f"{where}.regenerate counts segments from 1, got {index}")
+    seed = _typed(raw["seed"], int, f"{where}.seed") if "seed" in raw else None
+    if seed is not None and not 0 <= seed < MAX_SEED:
+        raise UDEError(f"{where}.seed must be between 0 and 2**63 - 1, got {seed}")
+    return Regenerate(str(base / previous) if previous and not Path(previous).is_absolute() else previous,
+                      index - 1, seed)
 
 
 def load_job_file(path: str | Path) -> list[Job]:

@@ -26,7 +26,7 @@ beat phase under it (utt.beat_slots).
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Callable, Sequence
 
@@ -36,12 +36,16 @@ from ..post import beatsync
 from ..motion import features as feats
 from ..conditions.audio import music_beats
 from ..errors import Cancelled, UDEError
-from .job import Options, Segment
+from .chain import SegmentPlan, plan_chain
+from .job import Options, Segment, decode_seed
+from .provenance import model_info, provenance_record
+from .splice import splice
 from ..motion.motion import KIND_AUDIO, KIND_TEXT, Motion
 
 PREFIX_TOKENS = 8  # the paper's text-then-audio transition
 MODEL_ENV = "UDE_MODEL"
 DEFAULT_MODEL_NAME = "ude-default"
+FEATURE_CACHE = 2  # ranges of music kept: a segment's and the probe of its beat join
 ProgressFn = Callable[[str, float], None]
 CancelFn = Callable[[], bool]
 
@@ -69,6 +73,13 @@ class _Context:
             raise Cancelled("generation cancelled")
 
 
+def _checked(segments: Sequence[Segment]) -> list[Segment]:
+    segments = [s.validate(f"segment {i + 1}") for i, s in enumerate(segments)]
+    if not segments:
+        raise UDEError("nothing to generate: no segments given")
+    return segments
+
+
 class UDEPipeline:
     def __init__(self, bundle, text_encoder=None, text_weights: str | None = None):
         self.bundle = bundle
@@ -81,7 +92,8 @@ class UDEPipeline:
         # True: recompute as the authors' release does (no KV-cache, every audio window
         # encoded on its own); the same tokens, slower. For `ude bench` and the tests.
         self.recompute = False
-        self._last_features = (None, None)  # (file key, features): generating again reuses them
+        self._features: dict = {}  # (file, range) -> features: generating again reuses them
+        self._model_info: dict | None = None
         from ..conditions.retrieval import RetrievalIndex
 
         self.retrieval = RetrievalIndex.from_stats(bundle.stats) if self.config.utt.retrieval else None
@@ -145,19 +157,24 @@ class UDEPipeline:
             kw["retrieved"] = (tokens.expand(batch, -1, -1), rmask.expand(batch, -1, -1))
         return glob.expand(batch, -1), seq.expand(batch, -1, -1), mask.expand(batch, -1), kw
 
-    def _raw_audio_features(self, seg: Segment) -> np.ndarray:
-        """(N, 438) features of the segment's music, 60 fps, before normalisation."""
+    def _raw_audio_features(self, path: str, start: float | None, end: float | None,
+                            refuse_silence: bool = True) -> np.ndarray:
+        """(N, 438) features of a range of a music file, 60 fps, before normalisation."""
         from ..conditions.audio import features_from_file
 
         try:  # the same range of the same, unchanged file: its features are already known
-            st = os.stat(seg.path)
-            key = (os.path.realpath(seg.path), st.st_mtime_ns, st.st_size, seg.start, seg.end)
+            st = os.stat(path)
+            key = (os.path.realpath(path), st.st_mtime_ns, st.st_size, start, end, refuse_silence)
         except OSError:
             key = None
-        if key is not None and self._last_features[0] == key:
-            return self._last_features[1]
-        raw = features_from_file(seg.path, seg.start, seg.end, refuse_silence=True)
-        self._last_features = (key, raw)
+        if key is not None and key in self._features:
+            self._features[key] = self._features.pop(key)  # the latest used goes last
+            return self._features[key]
+        raw = features_from_file(path, start, end, refuse_silence=refuse_silence)
+        if key is not None:
+            self._features[key] = raw
+            while len(self._features) > FEATURE_CACHE:
+                self._features.pop(next(iter(self._features)))
         return raw
 
     def _normalise_audio(self, raw: np.ndarray):
@@ -173,12 +190,11 @@ class UDEPipeline:
         top_k = self.config.top_k if o.top_k is None else o.top_k
         return dict(temperature=o.temperature, top_k=top_k or None, top_p=o.top_p, generator=ctx.generator)
 
-    def _text_tokens(self, seg: Segment, prefix, ctx: _Context, batch: int):
-        """Tokens for a text segment; beyond the UTT's block, slide with half a block of context."""
+    def _text_tokens(self, seg: Segment, n: int, prefix, ctx: _Context, batch: int):
+        """n tokens for a text segment; beyond the UTT's block, slide with half a block of context."""
         import torch
 
         utt = self.bundle.utt
-        n = max(1, round(seg.seconds * self.config.fps / self.config.downsample))
         glob, seq, mask, cond_kw = self._encode_text(seg.prompt, batch)
         z = utt.draw_noise(batch, ctx.generator)
         block, context = utt.cfg.block_size, utt.cfg.block_size // 2
@@ -343,58 +359,160 @@ class UDEPipeline:
     # --- the whole job ------------------------------------------------------------------
     def generate(self, segments: Sequence[Segment], options: Options | None = None,
                  progress: ProgressFn | None = None, cancel: CancelFn | None = None) -> list[Motion]:
-        """One Motion per sample (options.samples), with tokens, segments and texts filled in."""
+        """One Motion per sample (options.samples), with tokens, segments, texts and
+        provenance filled in. Segment i draws from its own seed (Segment.seed, else
+        job.segment_seed(options.seed, i))."""
+        options = (options or Options()).validate()
+        segments = _checked(segments)
+        ctx = self._context(options, progress, cancel)
+        plans = self._plan(segments, options)
+        tokens = self._sample_chain(plans, 0, None, ctx, options.samples)
+        motions = []
+        for take in range(options.samples):
+            m = self._render(tokens[take], plans, ctx, take)
+            m.provenance = self._provenance(plans, options, take)
+            motions.append(m)
+        return motions
+
+    def regenerate(self, previous_tokens, segments: Sequence[Segment], index: int, options: Options,
+                   seed: int | None = None, progress: ProgressFn | None = None, cancel: CancelFn | None = None,
+                   *, previous_segments: Sequence[Segment] | None = None, take: int = 0,
+                   previous_motion: Motion | None = None) -> Motion:
+        """Segment `index` (from 0) of a take drawn again, with `seed` (None: its own).
+
+        `previous_tokens` are the take's `motion.tokens`, made by `generate` (or an earlier
+        regenerate) from `previous_segments` (default: `segments`) with `options`; `take` is
+        which of its samples it was. The segments before `index` keep their tokens and their
+        frames bit for bit; segment `index` (as `segments` now asks for it) starts from their
+        last PREFIX_TOKENS tokens and the segments after it follow with their own seeds.
+
+        The kept frames are `previous_motion`'s where it is given (the take itself, e.g. its
+        .npz); else the previous tokens are decoded again, which gives generate's frames
+        exactly, but not those of a take that was itself regenerated (its frames after its
+        own join were spliced on, see splice.py): pass that one's motion."""
         import torch
 
-        options = (options or Options()).validate()
-        segments = [s.validate(f"segment {i + 1}") for i, s in enumerate(segments)]
-        if not segments:
-            raise UDEError("nothing to generate: no segments given")
-        generator = torch.Generator().manual_seed(int(options.seed))
-        ctx = _Context(options, generator, progress or (lambda stage, fraction: None), cancel or (lambda: False))
-        b = options.samples
-        d = self.config.downsample
-        pieces, spans, prefix = [], [], None  # spans: (first frame, end frame, output frames, sync)
-        for i, seg in enumerate(segments):
-            ctx.progress(f"segment {i + 1}/{len(segments)}: {seg.kind}", 0.0)
-            sync = None
-            if seg.kind == "text":
-                toks = self._text_tokens(seg, prefix, ctx, b)
-                frames = toks.shape[1] * d
+        options = options.validate()
+        segments = list(_checked(segments))
+        previous = segments if previous_segments is None else list(_checked(previous_segments))
+        if not (isinstance(index, int) and 0 <= index < len(segments)):
+            raise UDEError(f"no segment {index} to regenerate: the chain has segments 0 to {len(segments) - 1}")
+        if index > len(previous):
+            raise UDEError(f"segment {index} follows segments the previous motion does not have "
+                           f"(it had {len(previous)})")
+        if seed is not None:
+            segments[index] = replace(segments[index].validate(), seed=seed).validate(f"segment {index + 1}")
+        if not 0 <= take < options.samples:
+            raise UDEError(f"take {take} is not one of the {options.samples} samples")
+        tokens = self._checked_tokens(previous_tokens)
+        ctx = self._context(options, progress, cancel)
+        old_plans = self._plan(previous, options)
+        if sum(p.tokens for p in old_plans) != len(tokens):
+            raise UDEError(f"the previous motion has {len(tokens)} tokens but its segments and options "
+                           f"make {sum(p.tokens for p in old_plans)}: it was made from other segments or options")
+        plans = self._plan(segments, options, fixed=old_plans[:index])
+        kept = sum(p.tokens for p in plans[:index])
+        prefix = None
+        if index:  # the last tokens of the segment before, as generate chained them
+            prefix = torch.as_tensor(tokens[kept - plans[index - 1].tokens:kept][-PREFIX_TOKENS:])[None]
+        new = self._sample_chain(plans[index:], index, prefix, ctx, 1)[0]
+        chain = np.concatenate([tokens[:kept], new.numpy()])
+        motion = self._render(chain, plans, ctx, take)
+        boundary = sum(p.frames for p in plans[:index])
+        if boundary:
+            if previous_motion is None:
+                previous_motion = self._render(tokens, old_plans, ctx, take)
+            elif (previous_motion.num_frames != sum(p.frames for p in old_plans)
+                  or previous_motion.tokens is not None and not np.array_equal(previous_motion.tokens, tokens)):
+                raise UDEError(f"the previous motion ({previous_motion.num_frames} frames) is not the one "
+                               "its tokens, segments and options make")
+            motion = splice(previous_motion, motion, boundary)
+        motion.provenance = self._provenance(plans, options, take, regenerated=index)
+        return motion
+
+    def _context(self, options: Options, progress, cancel) -> _Context:
+        import torch
+
+        return _Context(options, torch.Generator(), progress or (lambda stage, fraction: None),
+                        cancel or (lambda: False))
+
+    def _checked_tokens(self, tokens) -> np.ndarray:
+        tokens = np.asarray(tokens)
+        if tokens.ndim != 1 or not len(tokens) or tokens.dtype.kind not in "iu":
+            raise UDEError(f"previous tokens must be a 1-D array of whole numbers, got shape {tokens.shape} "
+                           f"of {tokens.dtype}")
+        size = self.config.vq.codebook_size
+        if tokens.min() < 0 or tokens.max() >= size:
+            raise UDEError(f"previous tokens must lie in 0..{size - 1} (this model's codebook), "
+                           f"got {tokens.min()}..{tokens.max()}: were they made by another model?")
+        return tokens.astype(np.int64)
+
+    def _plan(self, segments: Sequence[Segment], options: Options, fixed=()) -> list[SegmentPlan]:
+        from ..conditions.audio import audio_duration
+
+        return plan_chain(segments, options, self.config, self._raw_audio_features, audio_duration, fixed)
+
+    def _sample_chain(self, plans: Sequence[SegmentPlan], first: int, prefix, ctx: _Context, batch: int):
+        """Tokens (batch, N) of the plans in order, each segment from its own seed, the first
+        after `prefix` (the segment before, or None); `first` numbers them for progress."""
+        import torch
+
+        pieces = []
+        for i, p in enumerate(plans):
+            ctx.progress(f"segment {first + i + 1}/{first + len(plans)}: {p.segment.kind}", 0.0)
+            own = replace(ctx, generator=torch.Generator().manual_seed(p.seed))
+            if p.segment.kind == "text":
+                toks = self._text_tokens(p.segment, p.tokens, prefix, own, batch)
             else:
-                raw = self._raw_audio_features(seg)
-                frames = raw.shape[0] // self.config.audio_per_token * d  # the music's length
-                if options.beat_sync:
-                    sync = beatsync.plan(music_beats(raw) / self.config.audio_fps, self.config.beat_sync_bpm)
-                if sync is not None:
-                    raw = beatsync.stretch_features(raw, sync.scale)
-                toks = self._audio_tokens(seg, raw, prefix, ctx, b)
-            first = spans[-1][1] if spans else 0
-            spans.append((first, first + toks.shape[1] * d, frames, sync))
+                toks = self._audio_tokens(p.segment, p.raw, prefix, own, batch)
             pieces.append(toks)
             prefix = toks[:, -PREFIX_TOKENS:]
-        tokens = torch.cat(pieces, dim=1)
-        frames = self._decode(tokens, ctx)
+        return torch.cat(pieces, dim=1)
+
+    def _render(self, tokens, plans: Sequence[SegmentPlan], ctx: _Context, take: int) -> Motion:
+        """One take's tokens (N,) -> its Motion. The same tokens, plans and options always give
+        the same motion (the diffusion decoder draws from the take's own seed), so that
+        regenerate can render a previous take again and keep its frames."""
+        import torch
+
+        o, d = ctx.options, self.config.downsample
+        own = replace(ctx, generator=torch.Generator().manual_seed(decode_seed(o.seed, take)))
+        frames = self._decode(torch.as_tensor(np.asarray(tokens, dtype=np.int64))[None], own)
         ctx.progress("decoding", 1.0)
         mean = self._stat("motion_mean", self.config.frame_dim)
         std = self._stat("motion_std", self.config.frame_dim)
-        frames = (frames * std + mean).numpy()
-        ends = np.cumsum([f for _, _, f, _ in spans])
-        kinds = [KIND_TEXT if s.kind == "text" else KIND_AUDIO for s in segments]
-        seg_frames = np.array([(e - f, e, k) for (_, _, f, _), e, k in zip(spans, ends, kinds)], dtype=np.int64)
-        texts = [s.prompt if s.kind == "text" else Path(s.path).name for s in segments]
-        motions = []
-        for j in range(b):
-            m = feats.decode(frames[j], self.frame_repr, fps=self.config.fps)
-            if any(sync is not None for *_, sync in spans):
-                m = beatsync.apply(m, spans, options.beat_accent)
-            m.tokens, m.segments, m.texts = tokens[j].numpy(), seg_frames, texts
-            if options.cleanup:
-                from ..post.cleanup import clean_motion
+        m = feats.decode((frames * std + mean).numpy()[0], self.frame_repr, fps=self.config.fps)
+        spans, first = [], 0  # (first frame, end frame, output frames, sync) per segment
+        for p in plans:
+            spans.append((first, first + p.tokens * d, p.frames, p.sync))
+            first += p.tokens * d
+        if any(sync is not None or end - start != out for start, end, out, sync in spans):
+            m = beatsync.apply(m, spans, o.beat_accent)
+        ends = np.cumsum([p.frames for p in plans])
+        kinds = [KIND_TEXT if p.segment.kind == "text" else KIND_AUDIO for p in plans]
+        m.segments = np.array([(e - p.frames, e, k) for p, e, k in zip(plans, ends, kinds)], dtype=np.int64)
+        m.tokens = np.asarray(tokens, dtype=np.int64)
+        m.texts = [p.segment.prompt if p.segment.kind == "text" else Path(p.segment.path).name for p in plans]
+        if o.cleanup:
+            from ..post.cleanup import clean_motion
 
-                m = clean_motion(m)
-            motions.append(m)
-        return motions
+            m = clean_motion(m)
+        return m
+
+    @property
+    def model_info(self) -> dict:
+        """The model's name, version (a hash of its files) and licence, for provenance."""
+        if self._model_info is None:
+            self._model_info = model_info(self.bundle)
+        return self._model_info
+
+    def _provenance(self, plans, options: Options, take: int, regenerated: int | None = None) -> dict:
+        resolved = {"top_k": self.config.top_k if options.top_k is None else options.top_k,
+                    "audio_hop": options.audio_hop or self.config.audio_hop}
+        if options.decoder == "dmd":
+            resolved["steps"] = options.steps or self.config.dmd.sample_steps
+        return provenance_record(self.model_info, plans, options, take, fps=self.config.fps,
+                                 resolved=resolved, regenerated=regenerated)
 
     # --- conveniences -----------------------------------------------------------------
     def text(self, prompt: str, seconds: float = 4.0, **options) -> list[Motion]:

@@ -7,6 +7,7 @@ rotations, joint 0 being the global orientation.
 
 from __future__ import annotations
 
+import json
 import zipfile
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -31,6 +32,7 @@ class Motion:
     segments: np.ndarray | None = None  # (S, 3) start frame, end frame, kind
     texts: list[str] = field(default_factory=list)
     contacts: np.ndarray | None = None  # (T, 4) booleans, ude_core.motion.contacts.CONTACT_NAMES
+    provenance: dict | None = None  # what made it (ude_core.inference.provenance), JSON-serialisable
 
     def __post_init__(self):
         self.fps = float(self.fps)
@@ -142,6 +144,8 @@ class Motion:
             data["texts"] = np.array(self.texts, dtype=str)
         if self.contacts is not None:
             data["contacts"] = np.asarray(self.contacts, dtype=bool)
+        if self.provenance is not None:
+            data["provenance"] = np.array(json.dumps(self.provenance, ensure_ascii=False))
         with atomic_output(path) as tmp:
             with open(tmp, "wb") as f:
                 np.savez_compressed(f, **data)
@@ -160,7 +164,8 @@ class Motion:
                         tokens=z["tokens"] if "tokens" in z.files else None,
                         segments=z["segments"] if "segments" in z.files else None,
                         texts=[str(t) for t in z["texts"]] if "texts" in z.files else [],
-                        contacts=z["contacts"] if "contacts" in z.files else None)
+                        contacts=z["contacts"] if "contacts" in z.files else None,
+                        provenance=_provenance(z, path))
         except (zipfile.BadZipFile, ValueError, OSError, EOFError) as e:
             raise UDEError(f"{path}: not a readable .npz motion file ({e})") from None
         if m.num_frames > MAX_FRAMES:
@@ -168,6 +173,18 @@ class Motion:
         if not (np.isfinite(m.trans).all() and np.isfinite(m.poses).all()):
             raise UDEError(f"{path}: contains NaN or infinite values")
         return m
+
+
+def _provenance(z, path: Path) -> dict | None:
+    if "provenance" not in z.files:
+        return None
+    try:
+        record = json.loads(str(z["provenance"]))
+    except json.JSONDecodeError as e:
+        raise UDEError(f"{path}: its provenance is not valid JSON ({e})") from None
+    if not isinstance(record, dict):
+        raise UDEError(f"{path}: its provenance is not a JSON object")
+    return record
 
 
 def swap_left_right(text: str) -> str:

@@ -227,8 +227,9 @@ def _resize(motion: Motion, frames: int) -> Motion:
 def apply(motion: Motion, spans: list[tuple[int, int, int, SyncPlan | None]],
           accent_depth: float = 0.0) -> Motion:
     """Sync the audio spans of a whole job's motion. spans: (first frame, end frame,
-    output frames, plan) per segment in order, covering the motion; text spans and
-    unsynced audio (plan None) keep their frames."""
+    output frames, plan) per segment in order, covering the motion; the other spans (text,
+    unsynced audio: plan None) are played in their output frames, which a beat join
+    (inference/chain.py) may have made a few more or fewer than they have."""
     from dataclasses import replace
 
     trans, poses = [], []
@@ -237,6 +238,8 @@ def apply(motion: Motion, spans: list[tuple[int, int, int, SyncPlan | None]],
                         tokens=None, segments=None, contacts=None)
         if sync is not None:
             piece = sync_span(piece, frames, sync, accent_depth)
+        elif frames != end - start:
+            piece = _resize(piece, frames)
         trans.append(piece.trans)
         poses.append(piece.poses)
     return replace(motion, trans=np.concatenate(trans), poses=np.concatenate(poses),
