@@ -269,3 +269,62 @@ def test_the_takes_panel_draws(fake):
     for i, item in enumerate(arm.ude_takes.items):
         ui.UDE_UL_takes.draw_item(None, bpy.context, CheckingLayout(log), arm.ude_takes, item, 0, None, "", i)
     assert {"ude.take_keep", "ude.take_more", "ude.segment_regenerate", "ude.take_use"} <= set(log)
+
+
+REAL = r'''
+import json, sys
+import bpy, numpy as np
+import ude_blender
+from ude_blender import keys, prefs
+bpy.ops.wm.read_factory_settings(use_empty=True)
+ude_blender.register()
+prefs.get = lambda context=None: type("P", (), {{"model_dir": {model!r}, "smpl_model": ""}})()
+scene = bpy.context.scene
+scene.render.fps = 20
+for prompt, seconds in (("a person walks", 1.0), ("a person waves", 0.8), ("a person bows", 0.6)):
+    item = scene.ude.segments.add()
+    item.kind, item.prompt, item.seconds = "TEXT", prompt, seconds
+scene.ude.variations, scene.ude.seed = 2, 3
+assert bpy.ops.ude.generate() == {{"FINISHED"}}
+arm = scene.ude.target
+bpy.ops.ude.take_use(index=1)
+source = arm.ude_takes.items[1].action
+def all_keys(a):
+    return {{(f.data_path, f.array_index): keys.read_keys(f) for f in keys.action_fcurves(a)}}
+before = all_keys(source)
+assert bpy.ops.ude.segment_regenerate(index=1, seed=11) == {{"FINISHED"}}, bpy.context.window_manager.ude_status.error
+new = arm.ude_takes.items[-1].action
+after = all_keys(new)
+boundary = 21
+same = all(np.array_equal(after[c][after[c][:, 0] < boundary], before[c][before[c][:, 0] < boundary]) for c in before)
+moved = max(np.abs(after[c][after[c][:, 0] >= boundary, 1] - before[c][before[c][:, 0] >= boundary, 1]).max()
+            for c in before if len(before[c]) > 1)
+doc = json.loads(new["ude_provenance"])
+assert bpy.ops.ude.take_more(count=1) == {{"FINISHED"}}
+print("REAL", json.dumps({{"same": bool(same), "moved": float(moved), "takes": len(arm.ude_takes.items),
+                          "regenerated": doc.get("regenerated"), "seeds": [s["seed"] for s in doc["segments"]],
+                          "licence": new["ude_licence"], "engine": new["ude_engine"]}}))
+'''
+
+
+def test_real_engine_takes_and_regenerate(tmp_path):
+    """The real (untrained) engine behind the take operators, in its own process (as the
+    batch's real-engine test, for the same reason: torch beside a render's LLVM)."""
+    import os
+    import subprocess
+    import sys
+
+    pytest.importorskip("torch", reason="the real engine needs torch")
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": root}
+    model = tmp_path / "model"
+    r = subprocess.run([sys.executable, "-m", "ude_core.cli", "init", str(model)], capture_output=True,
+                       text=True, timeout=300, env=env)
+    assert r.returncode == 0, r.stderr[-300:]
+    r = subprocess.run([sys.executable, "-c", REAL.format(model=str(model))], capture_output=True, text=True,
+                       timeout=400, env=env)
+    lines = [line for line in r.stdout.splitlines() if line.startswith("REAL ")]
+    assert r.returncode == 0 and lines, (r.stdout + r.stderr)[-3000:]
+    got = json.loads(lines[-1][5:])
+    assert got["same"] and got["moved"] > 1e-4 and got["takes"] == 4, got
+    assert got["regenerated"] == 1 and got["seeds"][1] == 11 and got["engine"], got
