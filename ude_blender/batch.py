@@ -6,7 +6,8 @@
 
 The generation options are those of `ude generate` (--text/--seconds, --audio/--start/--end,
 --job, --seed, --samples, --decoder, --steps, --temperature, --top-k, --top-p, --model,
---text-weights). Add-on options: --rig smpl|FILE.blend[:OBJECT], --out FILE.blend,
+--text-weights); or --motion FILE puts a motion file (.npz, humanoid .bvh) onto the rig
+instead, retargeted the same way (--no-cleanup: its feet as they are). Add-on options: --rig smpl|FILE.blend[:OBJECT], --out FILE.blend,
 --export FILE.fbx|.glb|.gltf|.bvh, --render FILE.mp4 (Workbench: renders without a GPU),
 --fps, --in-place, --nla, --body. An audio segment also lands in the scene's sequencer as a
 sound strip playing exactly the part used, where it is used, and the frame range covers the
@@ -35,6 +36,7 @@ from .pure.engine import Options, Segment, UDEError, job as jobmod
 
 EXIT_USER_ERROR = 2
 EXPORTS = (".fbx", ".glb", ".gltf", ".bvh")
+MOTION_FILES = (".npz", ".bvh")  # what --motion reads (motion_file.load)
 _JOB_KEYS = {"rig", "export", "render", "fps", "in_place", "nla", "body", "blend"}
 
 
@@ -49,6 +51,8 @@ class BatchJob:
     exports: list[str] = field(default_factory=list)
     render: str = ""
     motion: str = ""  # .npz of the generated SMPL motion
+    source: str = ""  # --motion: a motion file (.npz or .bvh) applied instead of generating
+    cleanup: bool = True  # --motion: plant the feet of a file that has no contacts
     fps: float | None = None
     in_place: bool = False
     nla: bool = False
@@ -74,6 +78,9 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--in-place", action="store_true", help="no travel: the rig stays over its spot")
     b.add_argument("--nla", action="store_true", help="one NLA strip per segment")
     b.add_argument("--shard", help="I/N: run only jobs I, I+N, ... of the list (I from 0)")
+    b.add_argument("--motion", metavar="FILE",
+                   help="put this motion file (.npz of `ude generate`, or a humanoid .bvh) onto the rig "
+                        "instead of generating")
     return p
 
 
@@ -118,6 +125,14 @@ def tasks_from_args(a) -> list[BatchJob]:
     common = dict(rig=a.rig, fps=a.fps, in_place=a.in_place, nla=a.nla, body=body,
                   render_size=parse_size(a.render_size))
     cli = engine.module("cli")
+    if a.motion:
+        if a.job or a.text is not None or a.audio is not None:
+            raise UDEError("give either --motion or --text/--audio/--job, not both")
+        task = BatchJob((), cli.options_from_args(a), source=os.path.abspath(a.motion),
+                        cleanup=a.cleanup is not False, **common)
+        for path in ([a.out] if a.out else []) + a.export + ([a.render] if a.render else []):
+            _route(task, path, "command line")
+        return [task]
     segments = cli.segments_from_args(a)
     if a.job:
         jobs = jobmod.load_job_file(a.job)
@@ -185,6 +200,11 @@ def check_task(task: BatchJob) -> None:
     for path in [task.blend, task.render, task.motion, *task.exports]:
         if path and not Path(path).resolve().parent.is_dir():
             raise UDEError(f"{path}: folder {Path(path).resolve().parent} does not exist")
+    if task.source:
+        if os.path.splitext(task.source)[1].lower() not in MOTION_FILES:
+            raise UDEError(f"--motion {task.source}: not a motion file (use .npz or .bvh)")
+        if not os.path.isfile(task.source):
+            raise UDEError(f"--motion {task.source}: file not found")
     if task.rig != "smpl":
         blend, _ = split_rig(task.rig)
         if not os.path.isfile(blend):
@@ -246,26 +266,35 @@ def run_task(task: BatchJob, pipe, smpl_model: str = "", progress=None) -> dict:
 
     check_task(task)
     notes: list[str] = []
-    with errors.user_warnings(notes.append):
-        motions = pipe.generate(list(task.segments), task.options, progress=progress)
+    if task.source:
+        from . import motion_file
+
+        motions = [motion_file.load(task.source, task.cleanup)]
+    else:
+        with errors.user_warnings(notes.append):
+            motions = pipe.generate(list(task.segments), task.options, progress=progress)
     scene, obj = _scene_for(task, smpl_model)
     if task.fps:
         _set_fps(scene, task.fps)
-    labels = tuple(s.prompt if s.kind == "text" else Path(s.path).name for s in task.segments)
     mapping = None
     if obj is not None:
         mapping = mp.detect(obj.data.bones.keys(), ap.bundled_presets(), repr(obj.name))
-    request = ap.Request(scene=scene.name, segments=task.segments, anchors=(None,) * len(task.segments),
-                         labels=labels, options=task.options,
-                         target_uid=obj.session_uid if obj is not None else None,
-                         target_name=obj.name if obj is not None else "", mapping=mapping,
-                         start_frame=float(scene.frame_start), in_place=task.in_place, nla=task.nla,
-                         frame_range=True, body=task.body, smpl_model=smpl_model)
+    if task.source:
+        request = motion_file.file_request(scene, task.source, obj, mapping, in_place=task.in_place,
+                                           cleanup=task.cleanup, body=task.body, smpl_model=smpl_model)
+    else:
+        labels = tuple(s.prompt if s.kind == "text" else Path(s.path).name for s in task.segments)
+        request = ap.Request(scene=scene.name, segments=task.segments, anchors=(None,) * len(task.segments),
+                             labels=labels, options=task.options,
+                             target_uid=obj.session_uid if obj is not None else None,
+                             target_name=obj.name if obj is not None else "", mapping=mapping,
+                             start_frame=float(scene.frame_start), in_place=task.in_place, nla=task.nla,
+                             frame_range=True, body=task.body, smpl_model=smpl_model)
     result = ap.apply(request, motions)
     place = result.placement
     motion = motions[0]
     # Each audio segment plays from its own file, where its motion is on the timeline.
-    for seg, (f0, _), (s, e, _) in zip(task.segments, place.segments, motion.segments):
+    for seg, (f0, _), (s, e, _) in zip(task.segments, place.segments, motion.segments if task.segments else ()):
         if seg.kind == "audio":
             start = seg.start or 0.0
             sequencer.add_sound_strip(scene, seg.path, start, start + (e - s) / motion.fps, f0)
@@ -412,8 +441,10 @@ def main(argv: list[str] | None = None) -> int:
         from .pure import engine
 
         with engine.keep_triton_out():  # renders load Mesa's LLVM between generations
-            pipe = engine.load_pipeline(a.model) if not a.text_weights else \
-                engine.module("inference.pipeline").UDEPipeline.load(a.model, text_weights=a.text_weights)
+            pipe = None  # a motion file needs no model (nor torch)
+            if any(not task.source for task in tasks):
+                pipe = engine.load_pipeline(a.model) if not a.text_weights else \
+                    engine.module("inference.pipeline").UDEPipeline.load(a.model, text_weights=a.text_weights)
 
             def progress(stage, fraction):
                 print(f"  {stage}: {100 * fraction:.0f}%", file=sys.stderr)

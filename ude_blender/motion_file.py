@@ -21,18 +21,11 @@ from . import ops, prefs
 from .pure import engine
 from .pure.engine import Options, UDEError
 
-SUFFIXES = (".npz", ".bvh")
-
 
 def load(path: str, cleanup: bool = True):
     """The file as an SMPL-24 Motion, ready to retarget (a one-line UDEError if it is not)."""
-    suffix = os.path.splitext(path)[1].lower()
-    if suffix not in SUFFIXES:
-        raise UDEError(f"{path}: not a motion file (use .npz or .bvh)")
-    if not os.path.isfile(path):
-        raise UDEError(f"{path}: file not found")
     motion = engine.module("io.motion_file").load_motion_file(path)
-    if suffix == ".bvh":
+    if os.path.splitext(path)[1].lower() == ".bvh":
         motion = motion.canonicalize()
     if cleanup and motion.contacts is None:
         motion = engine.module("post.cleanup").clean_motion(motion)

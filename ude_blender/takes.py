@@ -20,7 +20,6 @@ from . import apply as ap
 from . import keys, ops, prefs
 from .pure import engine, takes as tk
 from .pure.engine import UDEError
-from .pure.worker import one_line
 
 
 def target(context):
@@ -152,13 +151,7 @@ def regenerate_work(request: ap.Request, redo: Redo):
 
 # --- operators -------------------------------------------------------------------------
 
-class _TakeOperator:
-    def fail(self, e: BaseException):
-        self.report({"ERROR"}, one_line(e))
-        return {"CANCELLED"}
-
-
-class UDE_OT_take_use(_TakeOperator, bpy.types.Operator):
+class UDE_OT_take_use(bpy.types.Operator):
     bl_idname = "ude.take_use"
     bl_label = "Play Take"
     bl_description = "Make this take the armature's active action (the one it replaces stays on the NLA)"
@@ -170,12 +163,12 @@ class UDE_OT_take_use(_TakeOperator, bpy.types.Operator):
         try:
             action = use(target(context), self.index, context.scene)
         except UDEError as e:
-            return self.fail(e)
+            return ops.fail(self, context, e)
         self.report({"INFO"}, f"playing {action.name}")
         return {"FINISHED"}
 
 
-class UDE_OT_take_keep(_TakeOperator, bpy.types.Operator):
+class UDE_OT_take_keep(bpy.types.Operator):
     bl_idname = "ude.take_keep"
     bl_label = "Keep Take"
     bl_description = "Keep this take and end the choice: the others are deleted, or stay stashed on the NLA"
@@ -189,16 +182,16 @@ class UDE_OT_take_keep(_TakeOperator, bpy.types.Operator):
         try:
             action = keep(target(context), self.index, self.discard_others, context.scene)
         except UDEError as e:
-            return self.fail(e)
+            return ops.fail(self, context, e)
         self.report({"INFO"}, f"kept {action.name}")
         return {"FINISHED"}
 
 
-class UDE_OT_take_more(_TakeOperator, bpy.types.Operator):
+class UDE_OT_take_more(bpy.types.Operator):
     bl_idname = "ude.take_more"
     bl_label = "More Takes"
     bl_description = "Generate more takes of the same request, with new seeds (in the background)"
-    bl_options = {"REGISTER"}
+    bl_options = {"REGISTER", "UNDO"}
 
     count: IntProperty(name="Takes", default=1, min=1, max=16)
     synchronous: BoolProperty(options={"HIDDEN", "SKIP_SAVE"})
@@ -214,12 +207,12 @@ class UDE_OT_take_more(_TakeOperator, bpy.types.Operator):
         return ops.launch(self, context, request, ops.make_work(request))
 
 
-class UDE_OT_segment_regenerate(_TakeOperator, bpy.types.Operator):
+class UDE_OT_segment_regenerate(bpy.types.Operator):
     bl_idname = "ude.segment_regenerate"
     bl_label = "Regenerate Segment"
     bl_description = ("Re-sample one segment of the take in use (a new seed, or its edited prompt or strip "
                       "range) and those after it; the segments before it keep their keys exactly. A new take")
-    bl_options = {"REGISTER"}
+    bl_options = {"REGISTER", "UNDO"}
 
     index: IntProperty(name="Segment", min=0, description="The segment to regenerate (0: the first)")
     seed: IntProperty(name="Seed", default=-1, min=-1, description="Its new seed (-1: one no take has used)")

@@ -120,7 +120,9 @@ class UDE_PT_main(bpy.types.Panel):
                          text=f"{status.stage or 'working'} {status.progress * 100:.0f}%")
             row.operator("ude.cancel", text="", icon="X")
         else:
-            layout.operator("ude.generate", icon="PLAY")
+            row = layout.row(align=True)
+            row.operator("ude.generate", icon="PLAY")
+            row.operator("ude.apply_motion_file", icon="IMPORT", text="")
         if status.error:
             box = layout.box()
             _wrapped(box, status.error, "ERROR")

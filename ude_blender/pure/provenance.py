@@ -23,7 +23,8 @@ MAX_SEGMENT_KEYS = 32  # ude_segment_1.. for the first segments; all of them are
 _FLAT = (("model", ("model", "name")), ("model_version", ("model", "version")),
          ("licence", ("model", "licence")), ("engine", ("engine", "version")), ("seed", ("options", "seed")),
          ("decoder", ("options", "decoder")), ("steps", ("resolved", "steps")), ("steps", ("options", "steps")),
-         ("take", ("take",)), ("regenerated", ("regenerated",)), ("source", ("blender", "source")))
+         ("take", ("take",)), ("regenerated", ("regenerated",)), ("source", ("source", "path")),
+         ("source", ("blender", "source")))
 # Every key flat() may write: what a newer take replaces on the object.
 KEYS = frozenset({PREFIX + name for name, _ in _FLAT} | {PREFIX + "segments", RECORD}
                  | {f"{PREFIX}segment_{i}" for i in range(1, MAX_SEGMENT_KEYS + 1)})
