@@ -142,3 +142,74 @@ def test_command_line_options_override_the_job_file(model, tmp_path, capsys):
 def test_absurd_seed_is_a_clear_error(model, capsys):
     code, _, err = run(capsys, "generate", "--model", model, "--text", "x", "--seed", str(2 ** 70))
     assert code == 2 and "seed" in err and "Traceback" not in err
+
+
+@pytest.fixture(scope="module")
+def song(tmp_path_factory):
+    import soundfile as sf
+
+    sr = 22050
+    t = np.arange(int(sr * 6)) / sr
+    y = 0.3 * np.sin(2 * np.pi * 440 * t) * (np.sin(2 * np.pi * 2 * t) > 0.5)  # 120 BPM pulses
+    path = tmp_path_factory.mktemp("audio") / "song.wav"
+    sf.write(path, y, sr)
+    return path
+
+
+def test_generate_records_provenance_in_the_npz_and_beside_a_bvh(model, song, tmp_path, capsys):
+    code, _, err = run(capsys, "generate", "--model", model, "--text", "a person waves", "--seconds", 2,
+                       "--audio", song, "--start", 0.6, "--end", 4, "--seed", 3, "--out", tmp_path / "c.npz")
+    assert code == 0, err
+    record = Motion.load(tmp_path / "c.npz").provenance
+    assert record["options"]["seed"] == 3 and [s["kind"] for s in record["segments"]] == ["text", "audio"]
+    assert record["segments"][1]["path"] == str(song.resolve()) and record["engine"]["version"]
+    code, _, err = run(capsys, "generate", "--model", model, "--text", "a person waves", "--seconds", 2,
+                       "--audio", song, "--start", 0.6, "--end", 4, "--seed", 3, "--out", tmp_path / "c.bvh")
+    assert code == 0, err
+    sidecar = json.loads((tmp_path / "c.json").read_text())
+    assert sidecar["segments"] == record["segments"] and sidecar["model"] == record["model"]
+    code, out, _ = run(capsys, "info", tmp_path / "c.npz", "--json")
+    assert json.loads(out)["provenance"]["segments"] == record["segments"]
+
+
+def test_regenerate_a_segment_from_the_command_line(model, song, tmp_path, capsys):
+    chain = ["--text", "a person waves", "--seconds", 2, "--audio", song, "--start", 0.6, "--end", 4]
+    assert run(capsys, "generate", "--model", model, *chain, "--seed", 3, "--out", tmp_path / "c.npz")[0] == 0
+    code, _, err = run(capsys, "generate", "--model", model, "--from", tmp_path / "c.npz", "--regenerate", 2,
+                       "--seed", 9, "--out", tmp_path / "c2.npz")
+    assert code == 0, err
+    old, new = Motion.load(tmp_path / "c.npz"), Motion.load(tmp_path / "c2.npz")
+    b = int(old.segments[1][0])
+    np.testing.assert_array_equal(new.poses[:b], old.poses[:b])
+    assert not np.array_equal(new.poses[b:], old.poses[b:])
+    assert new.provenance["segments"][1]["seed"] == 9 and new.provenance["regenerated"] == 1
+    # the same from a job file, from the regenerated take: its first segment again
+    (tmp_path / "again.toml").write_text('from = "c2.npz"\nregenerate = 1\nseed = 4\nout = "c3.npz"\n')
+    code, _, err = run(capsys, "generate", "--model", model, "--job", tmp_path / "again.toml")
+    assert code == 0, err
+    assert Motion.load(tmp_path / "c3.npz").provenance["segments"][0]["seed"] == 4
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--regenerate", 1], "go together"),
+    (["--from", "x.npz", "--regenerate", 1, "--temperature", 2], "not --temperature"),
+    (["--from", "x.npz", "--regenerate", 1, "--text", "walk"], "no --text"),
+    (["--from", "x.npz", "--regenerate", 0], "from 1"),
+    (["--from", "x.bvh", "--regenerate", 1], "needs the .npz"),
+])
+def test_bad_regenerate_requests(model, args, message, capsys):
+    code, _, err = run(capsys, "generate", "--model", model, *args)
+    assert code == 2 and message in err and err.count("\n") == 1
+
+
+def test_regenerate_needs_a_file_with_provenance(model, tmp_path, capsys):
+    Motion(20.0, np.zeros((8, 3)), np.zeros((8, 24, 3))).save(tmp_path / "plain.npz")
+    code, _, err = run(capsys, "generate", "--model", model, "--from", tmp_path / "plain.npz", "--regenerate", 1)
+    assert code == 2 and "no tokens and provenance" in err
+
+
+def test_no_beat_joins_flag(model, song, tmp_path, capsys):
+    chain = ["--text", "a person waves", "--seconds", 2, "--audio", song, "--start", 0.6, "--end", 4]
+    assert run(capsys, "generate", "--model", model, *chain, "--no-beat-joins", "--out", tmp_path / "n.npz")[0] == 0
+    m = Motion.load(tmp_path / "n.npz")
+    assert m.segments[0].tolist() == [0, 40, 0] and m.provenance["options"]["beat_joins"] is False

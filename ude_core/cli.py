@@ -17,29 +17,13 @@ from .errors import UDEError, unknown_keys
 EXIT_USER_ERROR = 2
 
 
-def _motion_from(path: Path, fps: float | None):
-    from .motion.motion import Motion
-
-    suffix = path.suffix.lower()
-    if suffix == ".bvh":
-        from .io.bvh import read_bvh
-        from .io.bvh_to_smpl import bvh_to_motion
-
-        motion = bvh_to_motion(read_bvh(path), fps=fps)
-    elif suffix == ".npz":
-        motion = Motion.load(path)
-    else:
-        raise UDEError(f"{path}: unknown motion format {suffix!r} (use .bvh or .npz)")
-    return motion
-
-
 def cmd_convert(a) -> int:
     src, dst = Path(a.input), Path(a.output)
     if dst.suffix.lower() not in (".bvh", ".npz"):
         raise UDEError(f"{dst}: unknown output format {dst.suffix!r} (use .bvh or .npz)")
-    motion = _motion_from(src, a.source_fps)
-    if a.fps:
-        motion = motion.resample(a.fps)
+    from .io.motion_file import load_motion_file
+
+    motion = load_motion_file(src, fps=a.fps or None, source_fps=a.source_fps)
     if a.canonicalize:
         motion = motion.canonicalize()
     if dst.suffix.lower() == ".npz":
@@ -67,7 +51,11 @@ def _describe_motion_file(path: Path) -> dict:
                 "channels": int(sum(len(c) for c in bvh.channels)), "frames": bvh.num_frames,
                 "fps": round(1.0 / bvh.frame_time, 4), "seconds": round(bvh.num_frames * bvh.frame_time, 3),
                 "smpl_mapping": mapping}
-    motion = _motion_from(path, None)
+    from .motion.motion import Motion
+
+    if path.suffix.lower() != ".npz":
+        raise UDEError(f"{path}: unknown motion format {path.suffix!r} (use .bvh or .npz)")
+    motion = Motion.load(path)
     info = {"file": str(path), "format": "npz", "frames": motion.num_frames, "fps": motion.fps,
             "seconds": round(motion.seconds, 3)}
     if motion.tokens is not None:
@@ -76,6 +64,8 @@ def _describe_motion_file(path: Path) -> dict:
         info["segments"] = motion.segments.tolist()
     if motion.texts:
         info["texts"] = motion.texts
+    if motion.provenance:
+        info["provenance"] = motion.provenance
     return info
 
 
@@ -119,12 +109,15 @@ def _write_motions(motions, out: Path) -> list[Path]:
                                              for i in range(len(motions))]
     for motion, path in zip(motions, paths):
         if path.suffix.lower() == ".bvh":
+            from .inference.provenance import write_sidecar
             from .io.bvh import write_bvh
             from .io.bvh_to_smpl import motion_to_bvh
 
             write_bvh(path, motion_to_bvh(motion))
+            if motion.provenance:  # a BVH has no room for it: NAME.json beside it
+                write_sidecar(path, motion.provenance)
         else:
-            motion.save(path)
+            motion.save(path)  # the provenance goes inside
     return paths
 
 
@@ -158,6 +151,9 @@ def add_generate_arguments(g) -> None:
                    help="keep the decoded motion as it is: no foot locking, leg IK or grounding")
     g.add_argument("--no-beat-sync", dest="beat_sync", action="store_false", default=None,
                    help="music: keep the model's own pace and timing instead of the music's tempo and beats")
+    g.add_argument("--no-beat-joins", dest="beat_joins", action="store_false", default=None,
+                   help="leave the joins between text and music where the lengths put them, "
+                        "not on the nearest beat of the music")
     g.add_argument("--beat-accent", type=float, metavar="DEPTH",
                    help=f"music, with beat sync: how much the motion eases into each beat, 0 (not at all) "
                         f"to {MAX_BEAT_ACCENT} (default {Options.beat_accent})")
@@ -173,7 +169,7 @@ def options_from_args(a, base=None):
              "temperature": a.temperature, "top_k": a.top_k, "top_p": a.top_p,
              "cleanup": getattr(a, "cleanup", None), "audio_hop": getattr(a, "audio_hop", None),
              "beat_sync": getattr(a, "beat_sync", None), "beat_accent": getattr(a, "beat_accent", None),
-             "prompt_weight": getattr(a, "prompt_weight", None)}
+             "prompt_weight": getattr(a, "prompt_weight", None), "beat_joins": getattr(a, "beat_joins", None)}
     return replace(base or Options(), **{k: v for k, v in given.items() if v is not None}).validate()
 
 
@@ -198,19 +194,45 @@ def segments_from_args(a) -> tuple:
     return tuple(segments)
 
 
+_SAMPLING_ARGS = ("samples", "decoder", "steps", "temperature", "top_k", "top_p", "cleanup", "audio_hop",
+                  "beat_sync", "beat_accent", "prompt_weight", "beat_joins")
+
+
+def _regenerate_job(a):
+    """`--from FILE --regenerate N`: segment N of the motion in FILE drawn again."""
+    from .inference.job import Job, Regenerate
+
+    if a.previous is None or a.regenerate is None:
+        raise UDEError("--from (the earlier motion) and --regenerate (its segment, from 1) go together")
+    if a.job or a.text is not None or a.audio is not None:
+        raise UDEError("--from takes the earlier motion's segments: give no --text, --audio or --job "
+                       "(edit segments in a job file with `from` and `regenerate`)")
+    given = [name for name in _SAMPLING_ARGS if getattr(a, name, None) is not None]
+    if given:
+        raise UDEError(f"--from keeps the earlier motion's options; only --seed (the segment's new seed) "
+                       f"may be given, not --{given[0].replace('_', '-')}")
+    if a.regenerate < 1:
+        raise UDEError(f"--regenerate counts segments from 1, got {a.regenerate}")
+    return Job((), out=a.out or "motion.npz", regenerate=Regenerate(a.previous, a.regenerate - 1, a.seed))
+
+
 def _jobs_from_args(a):
     from .inference.job import Job, load_job_file
 
+    if getattr(a, "previous", None) is not None or getattr(a, "regenerate", None) is not None:
+        return [_regenerate_job(a)]
     segments = segments_from_args(a)
     if a.job:
-        jobs = [Job(j.segments, options_from_args(a, j.options), j.out, j.extra) for j in load_job_file(a.job)]
+        jobs = [Job(j.segments, options_from_args(a, j.options), j.out, j.extra,
+                    j.regenerate and replace(j.regenerate, seed=j.regenerate.seed if a.seed is None else a.seed))
+                for j in load_job_file(a.job)]
         for i, job in enumerate(jobs):
             if job.extra:
                 raise unknown_keys(f"{a.job}: jobs[{i}]", job.extra)
         if a.out:
             if len(jobs) > 1:
                 raise UDEError("--out names one file but the job file has several jobs (give each an `out`)")
-            jobs = [Job(jobs[0].segments, jobs[0].options, a.out)]
+            jobs = [replace(jobs[0], out=a.out)]
         for i, job in enumerate(jobs):
             if not job.out:
                 raise UDEError(f"{a.job}: jobs[{i}] has no `out` and no --out was given")
@@ -232,10 +254,34 @@ def cmd_generate(a) -> int:
     pipe = UDEPipeline.load(a.model, text_weights=a.text_weights)
     with _progress_bar() as progress:
         for job in jobs:
-            motions = pipe.generate(job.segments, job.options, progress=progress)
+            if job.regenerate is not None:
+                motions = [_regenerate(pipe, job, progress)]
+            else:
+                motions = pipe.generate(job.segments, job.options, progress=progress)
             for path in _write_motions(motions, Path(job.out)):
                 print(f"{path}: {motions[0].num_frames} frames at {motions[0].fps:g} fps")
     return 0
+
+
+def _regenerate(pipe, job, progress):
+    """A job's Regenerate: the earlier .npz gives the tokens, frames and provenance (its
+    segments, seeds and options); the job's own segments, if any, are the edited chain."""
+    from .inference.provenance import segments_from_provenance
+    from .motion.motion import Motion
+
+    r = job.regenerate
+    if Path(r.previous).suffix.lower() != ".npz":
+        raise UDEError(f"{r.previous}: regenerating needs the .npz that `ude generate` wrote (its tokens)")
+    previous = Motion.load(r.previous)
+    if previous.tokens is None or not previous.provenance or "segments" not in previous.provenance:
+        raise UDEError(f"{r.previous}: holds no tokens and provenance to regenerate from "
+                       "(written by an older ude, or converted)")
+    segments, options, take = segments_from_provenance(previous.provenance, r.previous)
+    made_by, this = previous.provenance.get("model", {}).get("version"), pipe.model_info["version"]
+    if made_by != this:
+        raise UDEError(f"{r.previous} was made by model {made_by}, not by this one ({this}): give its --model")
+    return pipe.regenerate(previous.tokens, list(job.segments) or segments, r.index, options, seed=r.seed,
+                           progress=progress, previous_segments=segments, take=take, previous_motion=previous)
 
 
 class _progress_bar:
@@ -312,6 +358,11 @@ def build_parser(installed: bool = True) -> argparse.ArgumentParser:
     g = sub.add_parser("generate", help="generate motion from text, audio or a job file")
     add_generate_arguments(g)
     g.add_argument("--out", help="output .npz or .bvh (default motion.npz)")
+    g.add_argument("--from", dest="previous", metavar="FILE.npz",
+                   help="with --regenerate: a motion that `ude generate` wrote, to draw one of its segments again")
+    g.add_argument("--regenerate", type=int, metavar="N",
+                   help="draw segment N (from 1) of --from again, with --seed (default: its own seed); "
+                        "the segments before it keep their motion exactly")
     g.set_defaults(func=cmd_generate)
 
     n = sub.add_parser("init", help="write a randomly initialised model bundle")

@@ -223,7 +223,7 @@ def parse_job_text(text: str, base: Path, name: str = "job") -> list[Job]:
         raise UDEError(f"{name}: not valid TOML ({e})") from None
     raw_jobs = doc.get("jobs")
     if raw_jobs is None:
-        raw_jobs = [{k: v for k, v in doc.items() if k not in _OPTION_KEYS}]
+        raw_jobs = [{k: v for k, v in doc.items() if k not in _OPTION_KEYS or k == "seed"}]
     elif stray := set(doc) - _OPTION_KEYS - {"jobs"}:  # beside [[jobs]], only defaults of the options
         raise unknown_keys(name, stray, "beside [[jobs]] only sampling options may stand; put the rest in each job")
     if not isinstance(raw_jobs, list) or not raw_jobs:
