@@ -116,3 +116,9 @@ def test_batch_motion_onto_a_rig_from_a_blend(fake, tmp_path, capsys):
     assert "either --motion or" in capsys.readouterr().err
     assert batch.main(["--motion", str(tmp_path / "nope.npz"), "--out", str(out)]) == 2
     assert "file not found" in capsys.readouterr().err
+
+
+def test_batch_refuses_a_regenerating_job_with_a_pointer(fake, tmp_path, capsys):
+    (tmp_path / "j.toml").write_text('[[jobs]]\nout = "b.blend"\nfrom = "a.npz"\nregenerate = 2\n')
+    assert batch.main(["--job", str(tmp_path / "j.toml")]) == 2
+    assert "put the motion it writes onto a rig with --motion" in capsys.readouterr().err

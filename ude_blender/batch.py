@@ -144,6 +144,9 @@ def tasks_from_args(a) -> list[BatchJob]:
             unknown = set(job.extra) - _JOB_KEYS
             if unknown:
                 raise engine.errors.unknown_keys(where, unknown)
+            if getattr(job, "regenerate", None) is not None:
+                raise UDEError(f"{where}: `from` and `regenerate` are for `ude generate --job`; put the "
+                               "motion it writes onto a rig with --motion")
             task = BatchJob(job.segments, cli.options_from_args(a, job.options), name=f"job {k}", **common)
             extra = job.extra
 
