@@ -36,6 +36,7 @@ from .job import Options, Segment, segment_seed
 
 JOIN_MARGIN = 1.0  # seconds of music read past an asked end: room for a beat half a beat after it
 PROBE_BEFORE, PROBE_AFTER = 2.0, 4.0  # seconds around a music start searched for its beats
+EDGE = 0.3  # seconds: a beat this near the end of the audio read is the tracker's guess, not the music's
 
 FeaturesFn = Callable[..., np.ndarray]  # (path, start, end, refuse_silence=True) -> (N, 438) at 60 fps
 DurationFn = Callable[[str], "float | None"]  # seconds in an audio file, None where unknown
@@ -104,7 +105,7 @@ def _audio_plan(seg: Segment, seed: int, moved: int, options: Options, config, f
     frames = max(d, nominal - moved)
     if text_after is not None:
         beats = music_beats(raw) / afps
-        shift = _nearest_beat(beats, frames / fps, fps, low=d / fps, high=(len(raw) - 1) / afps)
+        shift = _nearest_beat(beats, frames / fps, fps, low=d / fps, high=(len(raw) - 1) / afps - EDGE)
         if text_frames(text_after, config) - shift < d:
             shift = 0
     else:
@@ -134,7 +135,7 @@ def _start_join(music: Segment, features: FeaturesFn, config) -> int:
     except UDEError:  # a bad range or file: the music's own read reports it
         return 0
     beats = music_beats(probe) / config.audio_fps + first - start  # seconds from the music's start
-    length = (last - start) - config.downsample / config.fps  # the music keeps one token at least
+    length = (last - start) - max(EDGE, config.downsample / config.fps)  # the music keeps one token at least
     return _nearest_beat(beats, 0.0, config.fps, low=first - start, high=length)
 
 
