@@ -15,10 +15,10 @@ CONFIG = default_config()
 PHASE, PERIOD, LENGTH = 0.1, 0.5, 10.0  # the fake song's beats: 0.1 s, 0.6 s, ... (120 BPM)
 
 
-def fake_features(path, start, end, refuse_silence=True):
+def fake_features(seg, refuse_silence=True):
     """Features of a 10 s song whose beat column marks 0.1 + 0.5 k seconds."""
-    start = start or 0.0
-    end = LENGTH if end is None else min(end, LENGTH)
+    start = seg.start or 0.0
+    end = LENGTH if seg.end is None else min(seg.end, LENGTH)
     n = 1 + int(round((end - start) * 60))
     raw = np.zeros((n, CONFIG.audio_dim), np.float32)
     t = start + np.arange(n) / 60

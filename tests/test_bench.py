@@ -60,7 +60,7 @@ def test_fast_paths_give_the_reference_recomputation_s_motion(tiny_pipe, song):
     for recompute in (True, False, False):  # the second fast run reuses the song's features
         tiny_pipe.recompute = recompute
         runs.setdefault(recompute, []).append(  # without beat sync: the authors' work, token for token
-            tiny_pipe.generate(segs, Options(seed=5, samples=2, top_k=20, beat_sync=False)))
+            tiny_pipe.generate(segs, Options(seed=5, samples=2, top_k=20, beat_sync=False, beat_joins=False)))
     tiny_pipe.recompute = False
     ref = runs[True][0]
     assert len(ref[0].tokens) == 10 + int(9.5 * 60) // 12  # the window slid

@@ -25,7 +25,7 @@ leave either segment shorter than one token, stays where it was.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Callable, Sequence
 
 import numpy as np
@@ -38,7 +38,7 @@ JOIN_MARGIN = 1.0  # seconds of music read past an asked end: room for a beat ha
 PROBE_BEFORE, PROBE_AFTER = 2.0, 4.0  # seconds around a music start searched for its beats
 EDGE = 0.3  # seconds: a beat this near the end of the audio read is the tracker's guess, not the music's
 
-FeaturesFn = Callable[..., np.ndarray]  # (path, start, end, refuse_silence=True) -> (N, 438) at 60 fps
+FeaturesFn = Callable[..., np.ndarray]  # (segment, refuse_silence=True) -> (N, 438) of its range, 60 fps
 DurationFn = Callable[[str], "float | None"]  # seconds in an audio file, None where unknown
 
 
@@ -97,7 +97,7 @@ def _audio_plan(seg: Segment, seed: int, moved: int, options: Options, config, f
     read_end = seg.end
     if text_after is not None and seg.end is not None and (length := duration(seg.path)) is not None:
         read_end = min(length, seg.end + JOIN_MARGIN)
-    raw = features(seg.path, start, read_end)
+    raw = features(replace(seg, start=start, end=read_end))
     rows = len(raw) if read_end == seg.end else min(len(raw), 1 + int(round((seg.end - start) * afps)))
     # The asked range's length in whole tokens, as the model reads music; a join moves its
     # ends, never the music's place on the timeline.
@@ -131,7 +131,7 @@ def _start_join(music: Segment, features: FeaturesFn, config) -> int:
     first = max(0.0, start - PROBE_BEFORE)
     last = start + PROBE_AFTER if music.end is None else min(music.end, start + PROBE_AFTER)
     try:  # a few seconds around the start: cheap, and it sees the beats just before it
-        probe = features(music.path, first, last, refuse_silence=False)
+        probe = features(replace(music, start=first, end=last), refuse_silence=False)
     except UDEError:  # a bad range or file: the music's own read reports it
         return 0
     beats = music_beats(probe) / config.audio_fps + first - start  # seconds from the music's start

@@ -17,6 +17,12 @@ times fewer MATE encodings, the cost that dominates music. The window then ends 
 last of its h slots, so the earlier ones hear up to h-1 slots of music ahead of them and
 as much less of the music behind. Music segments are beat-synced afterwards (beatsync).
 
+Before any token is drawn, `chain.plan_chain` gives each segment its seed (Segment.seed, else
+job.segment_seed(Options.seed, index)), its frames and tokens, and for music its range and
+beat sync, with the joins between text and music moved onto beats. Each segment draws
+from its own seed and each take decodes from its own (job.decode_seed), so `regenerate`
+can draw one segment again, decode the previous take again exactly and splice.
+
 Where the model has them (config options of the UTT): a prompt's condition also holds the
 tokens of the training clips nearest it (conditions/retrieval.py); a music segment may
 carry a prompt, weighted by `Options.prompt_weight`; each token slot of the music hears the
@@ -34,7 +40,6 @@ import numpy as np
 
 from ..post import beatsync
 from ..motion import features as feats
-from ..conditions.audio import music_beats
 from ..errors import Cancelled, UDEError
 from .chain import SegmentPlan, plan_chain
 from .job import Options, Segment, decode_seed
@@ -45,7 +50,6 @@ from ..motion.motion import KIND_AUDIO, KIND_TEXT, Motion
 PREFIX_TOKENS = 8  # the paper's text-then-audio transition
 MODEL_ENV = "UDE_MODEL"
 DEFAULT_MODEL_NAME = "ude-default"
-FEATURE_CACHE = 2  # ranges of music kept: a segment's and the probe of its beat join
 ProgressFn = Callable[[str, float], None]
 CancelFn = Callable[[], bool]
 
@@ -92,7 +96,8 @@ class UDEPipeline:
         # True: recompute as the authors' release does (no KV-cache, every audio window
         # encoded on its own); the same tokens, slower. For `ude bench` and the tests.
         self.recompute = False
-        self._features: dict = {}  # (file, range) -> features: generating again reuses them
+        self._last_features = (None, None)  # (file key, features): generating again reuses them
+        self._last_probe = (None, None)  # the same for a beat join's look at a music's start
         self._model_info: dict | None = None
         from ..conditions.retrieval import RetrievalIndex
 
@@ -157,24 +162,22 @@ class UDEPipeline:
             kw["retrieved"] = (tokens.expand(batch, -1, -1), rmask.expand(batch, -1, -1))
         return glob.expand(batch, -1), seq.expand(batch, -1, -1), mask.expand(batch, -1), kw
 
-    def _raw_audio_features(self, path: str, start: float | None, end: float | None,
-                            refuse_silence: bool = True) -> np.ndarray:
-        """(N, 438) features of a range of a music file, 60 fps, before normalisation."""
+    def _raw_audio_features(self, seg: Segment, refuse_silence: bool = True) -> np.ndarray:
+        """(N, 438) features of the segment's range of its music, 60 fps, before normalisation;
+        refuse_silence=False for the few seconds a beat join looks at (chain.py)."""
         from ..conditions.audio import features_from_file
 
         try:  # the same range of the same, unchanged file: its features are already known
-            st = os.stat(path)
-            key = (os.path.realpath(path), st.st_mtime_ns, st.st_size, start, end, refuse_silence)
+            st = os.stat(seg.path)
+            key = (os.path.realpath(seg.path), st.st_mtime_ns, st.st_size, seg.start, seg.end)
         except OSError:
             key = None
-        if key is not None and key in self._features:
-            self._features[key] = self._features.pop(key)  # the latest used goes last
-            return self._features[key]
-        raw = features_from_file(path, start, end, refuse_silence=refuse_silence)
-        if key is not None:
-            self._features[key] = raw
-            while len(self._features) > FEATURE_CACHE:
-                self._features.pop(next(iter(self._features)))
+        slot = "_last_features" if refuse_silence else "_last_probe"
+        last_key, last = getattr(self, slot)
+        if key is not None and last_key == key:
+            return last
+        raw = features_from_file(seg.path, seg.start, seg.end, refuse_silence=refuse_silence)
+        setattr(self, slot, (key, raw))
         return raw
 
     def _normalise_audio(self, raw: np.ndarray):

@@ -1,13 +1,15 @@
 """Splicing a regenerated motion onto the frames it keeps (UDEPipeline.regenerate).
 
-The kept frames are the previous take's own, bit for bit. The new chain decodes the same
-tokens before the join, but its decoder windows and its clean-up see different motion
-after it, so its frame just before the join sits a little away from the kept one (a few
-millimetres and degrees for the built-in model). The new frames are moved onto the kept
-frame there: the path on the floor by a constant offset (a planted foot does not slide),
-the height and each joint's rotation by the difference at the join, faded out over
-`BLEND_FRAMES` with a smoothstep, so there is no pop and the new motion's own timing,
-beats included, is kept.
+The kept frames are the previous take's own, bit for bit. The new chain has the same
+tokens before the join, but the decoder reads tokens in 8 s windows and the window across
+the join now holds the new tokens after it, so the new chain's frames for up to 8 s before
+the join differ from the kept ones (and beat sync and clean-up see other motion): at the
+join the new chain stands up to a metre away along its path and some tens of degrees
+away in its joints, for the built-in model. The new frames are therefore moved onto the
+kept frame at the join: the path on the floor by a constant offset (a planted foot does
+not slide), the height and each joint's rotation by their difference at the join, faded
+out over `BLEND_FRAMES` with a smoothstep. There is no pop, and the new motion keeps its
+own timing, beats included.
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ import numpy as np
 from ..motion import rotations as rot
 from ..motion.motion import Motion
 
-BLEND_FRAMES = 8  # 0.4 s at 20 fps: the length of the decoder's window overlap
+BLEND_FRAMES = 16  # 0.8 s at 20 fps: long enough that a turn of tens of degrees eases in
 
 
 def splice(old: Motion, new: Motion, boundary: int, blend: int = BLEND_FRAMES) -> Motion:
