@@ -35,3 +35,26 @@ def shared_data():
         return paths
 
     return archives
+
+
+@pytest.fixture(scope="session")
+def pulse_song(tmp_path_factory):
+    """A function giving the path of a wav (written once per session) of a 440 Hz tone
+    pulsing at 120 BPM, `seconds` long, mono or stereo: music enough for the engine's
+    audio features and beat tracker."""
+    made: dict[tuple[float, bool], Path] = {}
+
+    def song(seconds: float, stereo: bool = False) -> Path:
+        if (seconds, stereo) not in made:
+            import numpy as np
+            import soundfile as sf
+
+            sr = 22050
+            t = np.arange(int(sr * seconds)) / sr
+            y = 0.3 * np.sin(2 * np.pi * 440 * t) * (np.sin(2 * np.pi * 2 * t) > 0.5)
+            path = tmp_path_factory.mktemp("audio") / "song.wav"
+            sf.write(path, np.stack([y, y], 1) if stereo else y, sr)
+            made[seconds, stereo] = path
+        return made[seconds, stereo]
+
+    return song

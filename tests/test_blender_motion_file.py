@@ -13,11 +13,7 @@ bpy = pytest.importorskip("bpy")
 
 from ude_blender import batch, keys  # noqa: E402
 
-from test_blender_support import add_text, addon, fake, status  # noqa: E402,F401  (shared fixtures)
-
-
-def all_keys(action) -> dict:
-    return {(f.data_path, f.array_index): keys.read_keys(f) for f in keys.action_fcurves(action)}
+from test_blender_support import add_text, addon, all_keys, fake, status  # noqa: E402,F401  (shared fixtures)
 
 
 def exported_bvh(fake, path, seconds=2.0):

@@ -44,6 +44,13 @@ def add_text(scene, prompt="a person waves", seconds=1.0):
     return item
 
 
+def all_keys(action) -> dict:
+    """An action's keys, (n, 2) frame and value per F-curve, by (data path, array index)."""
+    from ude_blender import keys
+
+    return {(f.data_path, f.array_index): keys.read_keys(f) for f in keys.action_fcurves(action)}
+
+
 def strips(editor):
     """A sequence editor's top-level strips (4.4 renamed `sequences` to `strips`)."""
     return editor.strips if hasattr(editor, "strips") else editor.sequences

@@ -16,17 +16,13 @@ bpy = pytest.importorskip("bpy")
 from ude_blender import keys, ops  # noqa: E402
 from ude_blender.pure import takes as tk  # noqa: E402
 
-from test_blender_support import add_text, addon, fake, status  # noqa: E402,F401  (shared fixtures)
+from test_blender_support import add_text, addon, all_keys, fake, status  # noqa: E402,F401  (shared fixtures)
 
 
 def stash_strips(obj):
     """(track name, strip name, action) of every NLA strip of the object."""
     ad = obj.animation_data
     return [(t.name, s.name, s.action) for t in ad.nla_tracks for s in t.strips] if ad else []
-
-
-def all_keys(action) -> dict:
-    return {(f.data_path, f.array_index): keys.read_keys(f) for f in keys.action_fcurves(action)}
 
 
 def generate_takes(n=3, rig=None, seconds=1.0, prompts=("a person waves",)):

@@ -145,15 +145,8 @@ def test_absurd_seed_is_a_clear_error(model, capsys):
 
 
 @pytest.fixture(scope="module")
-def song(tmp_path_factory):
-    import soundfile as sf
-
-    sr = 22050
-    t = np.arange(int(sr * 6)) / sr
-    y = 0.3 * np.sin(2 * np.pi * 440 * t) * (np.sin(2 * np.pi * 2 * t) > 0.5)  # 120 BPM pulses
-    path = tmp_path_factory.mktemp("audio") / "song.wav"
-    sf.write(path, y, sr)
-    return path
+def song(pulse_song):
+    return pulse_song(6.0)
 
 
 def test_generate_records_provenance_in_the_npz_and_beside_a_bvh(model, song, tmp_path, capsys):

@@ -9,6 +9,7 @@ from ude_core.io.motion_file import load_motion_file
 from ude_core.motion import rotations as rot
 from ude_core.motion.motion import Motion
 from ude_core.motion.skeleton import JOINT_NAMES, Skeleton
+from test_retarget import Z_UP, smpl_walk
 
 MIXAMO = {"Pelvis": "Hips", "L_Hip": "LeftUpLeg", "R_Hip": "RightUpLeg", "Spine1": "Spine",
           "L_Knee": "LeftLeg", "R_Knee": "RightLeg", "Spine2": "Spine1", "L_Ankle": "LeftFoot",
@@ -17,21 +18,6 @@ MIXAMO = {"Pelvis": "Hips", "L_Hip": "LeftUpLeg", "R_Hip": "RightUpLeg", "Spine1
           "L_Shoulder": "LeftArm", "R_Shoulder": "RightArm", "L_Elbow": "LeftForeArm",
           "R_Elbow": "RightForeArm", "L_Wrist": "LeftHand", "R_Wrist": "RightHand",
           "L_Hand": "LeftHandIndex1", "R_Hand": "RightHandIndex1"}
-Z_UP = np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]])  # Y up, +Z forward -> Blender's Z up, -Y forward
-
-
-def walk(frames=45, fps=30.0):
-    t = np.arange(frames) / fps
-    ph = 2 * np.pi * t
-    p = np.zeros((frames, 24, 3))
-    p[:, 1, 0], p[:, 2, 0] = 0.5 * np.sin(ph), -0.5 * np.sin(ph)
-    p[:, 4, 0], p[:, 5, 0] = 0.6 * (1 - np.cos(ph)), 0.6 * (1 + np.cos(ph))
-    p[:, 16, 2], p[:, 17, 2] = -1.0, 1.0
-    p[:, 18, 1], p[:, 19, 1] = -0.4 * (1 + np.sin(ph)), 0.4 * (1 + np.sin(ph))
-    p[:, 0, 1] = 0.5 * t
-    p *= np.minimum(1.0, t * 3)[:, None, None]  # frame 0 stands in the T-pose
-    trans = np.stack([0.3 * t, 0.93 + 0.02 * np.sin(2 * ph), 1.0 * t], -1)
-    return Motion(fps, trans, p)
 
 
 def blender_export(motion: Motion, unit: float = 100.0) -> BVH:
@@ -53,7 +39,7 @@ def blender_export(motion: Motion, unit: float = 100.0) -> BVH:
 
 
 def test_a_blender_exported_mixamo_bvh(tmp_path):
-    motion = walk()
+    motion = smpl_walk(45, noise=0.0)
     path = tmp_path / "exported.bvh"
     write_bvh(path, blender_export(motion))
     assert "ROOT mixamorig:Hips" in path.read_text() and "CHANNELS 6" in path.read_text()
@@ -69,7 +55,7 @@ def test_a_blender_exported_mixamo_bvh(tmp_path):
 
 
 def test_an_npz_keeps_its_provenance_and_says_where_it_came_from(tmp_path):
-    motion = walk(frames=20, fps=20.0)
+    motion = smpl_walk(20, fps=20.0, noise=0.0)
     motion.provenance = {"format": "ude-provenance", "segments": [{"kind": "text", "prompt": "walk"}]}
     motion.save(tmp_path / "walk.npz")
     got = load_motion_file(tmp_path / "walk.npz")

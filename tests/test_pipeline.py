@@ -2,7 +2,6 @@
 
 import numpy as np
 import pytest
-import soundfile as sf
 
 from ude_core.models.bundle import init_bundle, load_bundle
 from ude_core.models.config import default_config
@@ -25,13 +24,21 @@ def pipe(model_dir):
 
 
 @pytest.fixture(scope="module")
-def song(tmp_path_factory):
-    sr = 22050
-    t = np.arange(int(sr * 10.5)) / sr
-    y = 0.3 * np.sin(2 * np.pi * 440 * t) * (np.sin(2 * np.pi * 2 * t) > 0.5)  # 120 BPM pulses
-    path = tmp_path_factory.mktemp("audio") / "song.wav"
-    sf.write(path, np.stack([y, y], 1), sr)
-    return path
+def song(pulse_song):
+    return pulse_song(10.5, stereo=True)
+
+
+def spy_prefixes(pipe, monkeypatch) -> list:
+    """The prefix each call of the UTT's sampler gets (None: none), in the order of the calls."""
+    seen = []
+    original = pipe.bundle.utt.sample
+
+    def spy(*args, prefix=None, **kw):
+        seen.append(None if prefix is None else prefix.clone())
+        return original(*args, prefix=prefix, **kw)
+
+    monkeypatch.setattr(pipe.bundle.utt, "sample", spy)
+    return seen
 
 
 def text(prompt="a person waves with the left hand", seconds=2.0):
@@ -71,14 +78,7 @@ def test_top_k_defaults_to_the_models_and_0_means_all_tokens(model_dir, monkeypa
 
 
 def test_chained_segments_carry_the_8_token_prefix(pipe, song, monkeypatch):
-    seen = []
-    original = pipe.bundle.utt.sample
-
-    def spy(*args, prefix=None, **kw):
-        seen.append(None if prefix is None else prefix.clone())
-        return original(*args, prefix=prefix, **kw)
-
-    monkeypatch.setattr(pipe.bundle.utt, "sample", spy)
+    seen = spy_prefixes(pipe, monkeypatch)
     (m,) = pipe.generate([text(seconds=3.0), Segment("audio", path=str(song), start=0.5, end=4.5),
                           text("someone walks backwards", seconds=2.0)],
                          Options(seed=1, beat_sync=False, beat_joins=False))

@@ -5,7 +5,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import soundfile as sf
 
 import ude_core
 from ude_core.errors import UDEError
@@ -28,13 +27,8 @@ def pipe(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def song(tmp_path_factory):
-    sr = 22050
-    t = np.arange(int(sr * 6)) / sr
-    y = 0.3 * np.sin(2 * np.pi * 440 * t) * (np.sin(2 * np.pi * 2 * t) > 0.5)
-    path = tmp_path_factory.mktemp("audio") / "song.wav"
-    sf.write(path, y, sr)
-    return path
+def song(pulse_song):
+    return pulse_song(6.0)
 
 
 def test_the_builtin_models_licence_is_read_from_its_card():

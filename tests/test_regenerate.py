@@ -4,33 +4,14 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-import soundfile as sf
 
 from ude_core.errors import UDEError
 from ude_core.inference.job import Options, Segment, segment_seed
-from ude_core.inference.pipeline import PREFIX_TOKENS, UDEPipeline
+from ude_core.inference.pipeline import PREFIX_TOKENS
 from ude_core.inference.splice import BLEND_FRAMES, splice
-from ude_core.models.bundle import init_bundle
-from ude_core.models.config import default_config
 from ude_core.motion import rotations as rot
 from ude_core.motion.motion import Motion
-
-
-@pytest.fixture(scope="module")
-def pipe(tmp_path_factory):
-    path = tmp_path_factory.mktemp("model") / "ude"
-    init_bundle(path, default_config(), seed=0)
-    return UDEPipeline.load(path)
-
-
-@pytest.fixture(scope="module")
-def song(tmp_path_factory):
-    sr = 22050
-    t = np.arange(int(sr * 10.5)) / sr
-    y = 0.3 * np.sin(2 * np.pi * 440 * t) * (np.sin(2 * np.pi * 2 * t) > 0.5)  # 120 BPM pulses
-    path = tmp_path_factory.mktemp("audio") / "song.wav"
-    sf.write(path, np.stack([y, y], 1), sr)
-    return path
+from test_pipeline import model_dir, pipe, song, spy_prefixes  # noqa: F401  (a random model, 10.5 s of 120 BPM)
 
 
 @pytest.fixture(scope="module")
@@ -81,14 +62,7 @@ def test_its_own_seed_again_gives_the_same_take(pipe, chain, take):
 
 
 def test_the_new_segment_starts_from_the_kept_prefix(pipe, chain, take, monkeypatch):
-    seen = []
-    original = pipe.bundle.utt.sample
-
-    def spy(*args, prefix=None, **kw):
-        seen.append(None if prefix is None else prefix.clone())
-        return original(*args, prefix=prefix, **kw)
-
-    monkeypatch.setattr(pipe.bundle.utt, "sample", spy)
+    seen = spy_prefixes(pipe, monkeypatch)
     pipe.regenerate(take.tokens, chain, 2, Options(seed=1), seed=3)
     kept = _kept_tokens(take, 2)
     np.testing.assert_array_equal(seen[0][0].numpy(), take.tokens[kept - PREFIX_TOKENS:kept])

@@ -123,15 +123,8 @@ def test_sentence_embedding_is_the_masked_mean_of_unit_length():
 
 # --- through the pipeline ------------------------------------------------------------------
 @pytest.fixture(scope="module")
-def song(tmp_path_factory):
-    import soundfile as sf
-
-    sr = 22050
-    t = np.arange(int(sr * 6)) / sr
-    y = 0.3 * np.sin(2 * np.pi * 440 * t) * (np.sin(2 * np.pi * 2 * t) > 0.5)  # 120 BPM pulses
-    path = tmp_path_factory.mktemp("audio") / "song.wav"
-    sf.write(path, y, sr)
-    return path
+def song(pulse_song):
+    return pulse_song(6.0)
 
 
 def bundle_with_additions(path, index=True):

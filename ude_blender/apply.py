@@ -220,7 +220,7 @@ def stamp(action, motion, request: Request, m: mp.Mapping, obj, number: int, sam
              "samples": request.options.samples, "source": request.source}
     if request.keep_before is not None:
         addon["regenerated_segment"] = request.keep_before[1] + 1
-    doc = provenance.record(getattr(motion, "provenance", None), request.segments, request.options, addon)
+    doc = provenance.record(motion.provenance, request.segments, request.options, addon)
     for key, value in provenance.flat(doc).items():
         action[key] = value
     if not request.source:  # a motion file is no request to make more of

@@ -7,11 +7,12 @@
 The generation options are those of `ude generate` (--text/--seconds, --audio/--start/--end,
 --job, --seed, --samples, --decoder, --steps, --temperature, --top-k, --top-p, --model,
 --text-weights); or --motion FILE puts a motion file (.npz, humanoid .bvh) onto the rig
-instead, retargeted the same way (--no-cleanup: its feet as they are). Add-on options: --rig smpl|FILE.blend[:OBJECT], --out FILE.blend,
---export FILE.fbx|.glb|.gltf|.bvh, --render FILE.mp4 (Workbench: renders without a GPU),
---fps, --in-place, --nla, --body. An audio segment also lands in the scene's sequencer as a
-sound strip playing exactly the part used, where it is used, and the frame range covers the
-motion, so a render carries the music in sync.
+instead, retargeted the same way (--no-cleanup: its feet as they are). Add-on options:
+--rig smpl|FILE.blend[:OBJECT], --out FILE.blend, --export FILE.fbx|.glb|.gltf|.bvh,
+--render FILE.mp4 (Workbench: renders without a GPU), --fps, --in-place, --nla, --body.
+An audio segment also lands in the scene's sequencer as a sound strip playing exactly the
+part used, where it is used, and the frame range covers the motion, so a render carries
+the music in sync.
 
 In a job file each [[jobs]] table may carry the add-on's keys next to its segments:
 `rig`, `export`, `render`, `fps`, `in_place`, `nla`, `body` (paths relative to the job
@@ -144,7 +145,7 @@ def tasks_from_args(a) -> list[BatchJob]:
             unknown = set(job.extra) - _JOB_KEYS
             if unknown:
                 raise engine.errors.unknown_keys(where, unknown)
-            if getattr(job, "regenerate", None) is not None:
+            if job.regenerate is not None:
                 raise UDEError(f"{where}: `from` and `regenerate` are for `ude generate --job`; put the "
                                "motion it writes onto a rig with --motion")
             task = BatchJob(job.segments, cli.options_from_args(a, job.options), name=f"job {k}", **common)

@@ -47,18 +47,11 @@ def panel_request(context, path: str) -> ap.Request:
     """The panel's target and timeline settings for a motion file."""
     scene = context.scene
     s = scene.ude
-    target = s.target
-    mapping = None
-    if target is not None:
-        if target.type != "ARMATURE":
-            raise UDEError(f"{target.name!r} is not an armature")
-        mapping = ops.target_mapping(target)
-        ap.prepare(target, mapping, context.view_layer)  # fail before reading the file
-    p = prefs.get(context)
+    target, mapping = ops.panel_target(context)  # fails before the file is read
     start = scene.frame_start if s.start == "SCENE" else scene.frame_current
     return file_request(scene, path, target, mapping, start_frame=start, in_place=s.in_place,
                         scale_root=s.scale_root, cleanup=s.cleanup, frame_range=s.frame_range, body=s.body,
-                        smpl_model=(p.smpl_model if p else "") or "")
+                        smpl_model=prefs.smpl_model(context))
 
 
 class UDE_OT_apply_motion_file(bpy.types.Operator):

@@ -92,26 +92,30 @@ def build_request(context) -> ap.Request:
     options = Options(seed=s.seed, samples=s.variations, decoder=s.decoder, steps=s.steps,
                       cleanup=s.cleanup, beat_sync=s.beat_sync, beat_accent=s.beat_accent,
                       prompt_weight=s.prompt_weight).validate()
-    p = prefs.get(context)
-    target = s.target
-    mapping = None
-    if target is not None:
-        if target.type != "ARMATURE":
-            raise UDEError(f"{target.name!r} is not an armature")
-        mapping = target_mapping(target)
-        ap.prepare(target, mapping, context.view_layer)  # fail now, not after generating
+    target, mapping = panel_target(context)
     if s.body == "SMPL" and target is None:
         from .pure import smpl_body
 
-        smpl_body.find_model_file((p.smpl_model if p else "") or "")
-    start = scene.frame_start if s.start == "SCENE" else scene.frame_current
+        smpl_body.find_model_file(prefs.smpl_model(context))
     return ap.Request(
         scene=scene.name, segments=tuple(segments), anchors=tuple(anchors), labels=tuple(labels),
         options=options, target_uid=target.session_uid if target else None,
-        target_name=target.name if target else "", mapping=mapping,
-        model_dir=bpy.path.abspath(p.model_dir) if p and p.model_dir else "",
-        start_frame=float(start), in_place=s.in_place, scale_root=s.scale_root, nla=s.nla,
-        frame_range=s.frame_range, body=s.body, smpl_model=(p.smpl_model if p else "") or "")
+        target_name=target.name if target else "", mapping=mapping, model_dir=prefs.model_dir(context),
+        start_frame=float(scene.frame_start if s.start == "SCENE" else scene.frame_current),
+        in_place=s.in_place, scale_root=s.scale_root, nla=s.nla, frame_range=s.frame_range, body=s.body,
+        smpl_model=prefs.smpl_model(context))
+
+
+def panel_target(context) -> tuple:
+    """The panel's target armature and its mapping, checked now ((None, None): a new one)."""
+    target = context.scene.ude.target
+    if target is None:
+        return None, None
+    if target.type != "ARMATURE":
+        raise UDEError(f"{target.name!r} is not an armature")
+    mapping = target_mapping(target)
+    ap.prepare(target, mapping, context.view_layer)  # fail now, not after generating
+    return target, mapping
 
 
 class Generated(list):
@@ -122,16 +126,18 @@ class Generated(list):
         self.warnings = list(warnings)
 
 
-def make_work(request: ap.Request):
-    """The engine's half of Generate, for a worker thread (or run_sync). Its warnings for the
-    user travel back through the task's queue (worker.RELAY), not in the result."""
+def make_work(request: ap.Request, run=None):
+    """The engine's half of an operator, for a worker thread (or run_sync): load the model,
+    then run(pipeline, progress, cancelled) -> motions (default: Generate's). Its warnings
+    for the user travel back through the task's queue (worker.RELAY), not in the result."""
     segments, options, model_dir = list(request.segments), request.options, request.model_dir or None
+    run = run or (lambda pipe, progress, cancel: pipe.generate(segments, options, progress=progress, cancel=cancel))
 
     def work(progress, cancelled):
         progress("loading model", 0.0)
         pipe = engine.pipeline(model_dir)
         with engine.keep_triton_out():
-            return pipe.generate(segments, options, progress=progress, cancel=cancelled)
+            return run(pipe, progress, cancelled)
 
     return work
 
@@ -324,11 +330,9 @@ def _on_load_post(*_args):
 
 # --- operators -------------------------------------------------------------------------
 
-class UDE_OT_generate(bpy.types.Operator):
-    bl_idname = "ude.generate"
-    bl_label = "Generate"
-    bl_description = "Generate motion from the segments onto the armature (a new action; nothing is overwritten)"
-    bl_options = {"REGISTER", "UNDO"}
+class EngineOperator:
+    """Generate, More Takes and Regenerate Segment (a mixin of bpy.types.Operator): when none
+    runs, self.prepare(context) -> (Request, work) on the main thread, then launch()."""
 
     synchronous: BoolProperty(name="Synchronous", options={"HIDDEN", "SKIP_SAVE"},
                               description="Run on the main thread (so by default in background mode)")
@@ -337,27 +341,30 @@ class UDE_OT_generate(bpy.types.Operator):
                                        "do not fire: the caller then calls the timer (tests do)")
 
     def execute(self, context):
-        if not ready(self, context):
+        if SESSION.busy():
+            self.report({"ERROR"}, "a generation is already running: wait for it or cancel it")
             return {"CANCELLED"}
+        if SESSION.stopping is not None and SESSION.stopping.thread.is_alive():
+            self.report({"ERROR"}, "the cancelled generation is still stopping; try again in a moment")
+            return {"CANCELLED"}
+        status = context.window_manager.ude_status
+        status.error = status.info = ""
         try:
-            request = build_request(context)
+            request, work = self.prepare(context)
         except UDEError as e:
             return fail(self, context, e)
-        return launch(self, context, request, make_work(request))
+        return launch(self, context, request, work)
 
 
-def ready(op, context) -> bool:
-    """Whether a new generation may start (none running or still stopping); clears the
-    status line for it. Reports why not."""
-    if SESSION.busy():
-        op.report({"ERROR"}, "a generation is already running: wait for it or cancel it")
-        return False
-    if SESSION.stopping is not None and SESSION.stopping.thread.is_alive():
-        op.report({"ERROR"}, "the cancelled generation is still stopping; try again in a moment")
-        return False
-    status = context.window_manager.ude_status
-    status.error = status.info = ""
-    return True
+class UDE_OT_generate(EngineOperator, bpy.types.Operator):
+    bl_idname = "ude.generate"
+    bl_label = "Generate"
+    bl_description = "Generate motion from the segments onto the armature (a new action; nothing is overwritten)"
+    bl_options = {"REGISTER", "UNDO"}
+
+    def prepare(self, context):
+        request = build_request(context)
+        return request, make_work(request)
 
 
 def fail(op, context, e: BaseException) -> set[str]:
@@ -372,8 +379,8 @@ def fail(op, context, e: BaseException) -> set[str]:
 
 def launch(op, context, request: ap.Request, work) -> set[str]:
     """Run the engine's half in the worker thread, its result applied by the timer; in
-    background mode (or asked to be synchronous) on this thread, unless op.threaded. The
-    operator needs the `threaded` and `synchronous` properties of Generate."""
+    background mode (or asked to be synchronous) on this thread, unless op.threaded (the
+    properties of EngineOperator)."""
     if op.threaded or not (bpy.app.background or op.synchronous):
         start(request, work)
         return {"FINISHED"}
@@ -577,10 +584,9 @@ class UDE_OT_create_smpl(bpy.types.Operator):
         from . import blender_rig
 
         s = context.scene.ude
-        p = prefs.get(context)
         try:
             obj = blender_rig.create_smpl_armature(context.collection or context.scene.collection, body=s.body,
-                                                   smpl_model=(p.smpl_model if p else "") or "")
+                                                   smpl_model=prefs.smpl_model(context))
         except UDEError as e:
             self.report({"ERROR"}, one_line(e))
             return {"CANCELLED"}

@@ -71,6 +71,18 @@ def get(context=None):
     return addon.preferences if addon else None
 
 
+def model_dir(context=None) -> str:
+    """The preferences' model folder as an absolute path ("": the built-in model)."""
+    p = get(context)
+    return bpy.path.abspath(p.model_dir) if p and p.model_dir else ""
+
+
+def smpl_model(context=None) -> str:
+    """The preferences' SMPL model file ("": none given)."""
+    p = get(context)
+    return (p.smpl_model if p else "") or ""
+
+
 @dataclass
 class DepsState:
     checked: bool = False

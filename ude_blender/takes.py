@@ -18,7 +18,7 @@ from bpy.props import BoolProperty, IntProperty
 
 from . import apply as ap
 from . import keys, ops, prefs
-from .pure import engine, takes as tk
+from .pure import takes as tk
 from .pure.engine import UDEError
 
 
@@ -79,11 +79,10 @@ def stored_request(action) -> tk.StoredRequest:
 
 
 def request_for(context, obj, stored: tk.StoredRequest, options, **kw) -> ap.Request:
-    p = prefs.get(context)
     return ap.Request(scene=context.scene.name, segments=stored.segments, anchors=stored.anchors,
                       labels=stored.labels, options=options, target_uid=obj.session_uid, target_name=obj.name,
-                      mapping=ops.target_mapping(obj), model_dir=bpy.path.abspath(p.model_dir) if p and p.model_dir
-                      else "", start_frame=stored.start_frame, in_place=stored.in_place,
+                      mapping=ops.target_mapping(obj), model_dir=prefs.model_dir(context),
+                      start_frame=stored.start_frame, in_place=stored.in_place,
                       scale_root=stored.scale_root, nla=False, frame_range=stored.frame_range, **kw)
 
 
@@ -136,17 +135,14 @@ def regenerate_request(context, obj, index: int, seed: int) -> tuple[ap.Request,
 
 def regenerate_work(request: ap.Request, redo: Redo):
     """The engine's half of Regenerate Segment, for the worker thread (or run_sync)."""
-    segments, options, model_dir = list(request.segments), request.options, request.model_dir or None
+    segments, options = list(request.segments), request.options
 
-    def work(progress, cancelled):
-        progress("loading model", 0.0)
-        pipe = engine.pipeline(model_dir)
-        with engine.keep_triton_out():
-            return [pipe.regenerate(list(redo.tokens), segments, redo.index, options, seed=redo.seed,
-                                    progress=progress, cancel=cancelled, previous_segments=list(redo.previous),
-                                    take=redo.take)]
+    def run(pipe, progress, cancelled):
+        return [pipe.regenerate(list(redo.tokens), segments, redo.index, options, seed=redo.seed,
+                                progress=progress, cancel=cancelled, previous_segments=list(redo.previous),
+                                take=redo.take)]
 
-    return work
+    return ops.make_work(request, run)
 
 
 # --- operators -------------------------------------------------------------------------
@@ -187,27 +183,20 @@ class UDE_OT_take_keep(bpy.types.Operator):
         return {"FINISHED"}
 
 
-class UDE_OT_take_more(bpy.types.Operator):
+class UDE_OT_take_more(ops.EngineOperator, bpy.types.Operator):
     bl_idname = "ude.take_more"
     bl_label = "More Takes"
     bl_description = "Generate more takes of the same request, with new seeds (in the background)"
     bl_options = {"REGISTER", "UNDO"}
 
     count: IntProperty(name="Takes", default=1, min=1, max=16)
-    synchronous: BoolProperty(options={"HIDDEN", "SKIP_SAVE"})
-    threaded: BoolProperty(options={"HIDDEN", "SKIP_SAVE"})
 
-    def execute(self, context):
-        if not ops.ready(self, context):
-            return {"CANCELLED"}
-        try:
-            request = more_request(context, target(context), self.count)
-        except UDEError as e:
-            return ops.fail(self, context, e)
-        return ops.launch(self, context, request, ops.make_work(request))
+    def prepare(self, context):
+        request = more_request(context, target(context), self.count)
+        return request, ops.make_work(request)
 
 
-class UDE_OT_segment_regenerate(bpy.types.Operator):
+class UDE_OT_segment_regenerate(ops.EngineOperator, bpy.types.Operator):
     bl_idname = "ude.segment_regenerate"
     bl_label = "Regenerate Segment"
     bl_description = ("Re-sample one segment of the take in use (a new seed, or its edited prompt or strip "
@@ -216,17 +205,10 @@ class UDE_OT_segment_regenerate(bpy.types.Operator):
 
     index: IntProperty(name="Segment", min=0, description="The segment to regenerate (0: the first)")
     seed: IntProperty(name="Seed", default=-1, min=-1, description="Its new seed (-1: one no take has used)")
-    synchronous: BoolProperty(options={"HIDDEN", "SKIP_SAVE"})
-    threaded: BoolProperty(options={"HIDDEN", "SKIP_SAVE"})
 
-    def execute(self, context):
-        if not ops.ready(self, context):
-            return {"CANCELLED"}
-        try:
-            request, redo = regenerate_request(context, target(context), self.index, self.seed)
-        except UDEError as e:
-            return ops.fail(self, context, e)
-        return ops.launch(self, context, request, regenerate_work(request, redo))
+    def prepare(self, context):
+        request, redo = regenerate_request(context, target(context), self.index, self.seed)
+        return request, regenerate_work(request, redo)
 
 
 classes = (UDE_OT_take_use, UDE_OT_take_keep, UDE_OT_take_more, UDE_OT_segment_regenerate)

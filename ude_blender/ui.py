@@ -60,8 +60,7 @@ class UDE_PT_main(bpy.types.Panel):
     bl_label = "UDE Motion"
 
     def draw(self, context):
-        p = prefs.get(context)
-        ops.preload(bpy.path.abspath(p.model_dir) if p and p.model_dir else "")
+        ops.preload(prefs.model_dir(context))
         layout = self.layout
         s = context.scene.ude
         status = context.window_manager.ude_status

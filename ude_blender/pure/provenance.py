@@ -57,11 +57,10 @@ def record(engine_record: dict | None, segments, options, addon: dict) -> dict:
     version and the request or the file, with the add-on's own part under "blender"."""
     if engine_record:
         doc = dict(engine_record)
-    elif addon.get("source"):
-        doc = {"engine": {"name": "ude_core", "version": getattr(core, "__version__", "")}}
     else:
-        doc = {"engine": {"name": "ude_core", "version": getattr(core, "__version__", "")},
-               "segments": [asdict(s) for s in segments], "options": asdict(options)}
+        doc = {"engine": {"name": "ude_core", "version": core.__version__}}
+        if not addon.get("source"):
+            doc.update(segments=[asdict(s) for s in segments], options=asdict(options))
     doc["blender"] = dict(addon)
     return doc
 

@@ -68,16 +68,12 @@ def take_name(base: str, number: int, single: bool) -> str:
     return base if single and number == 1 else f"{base} v{number}"
 
 
-def _unseeded(seg: Segment) -> Segment:
-    return replace(seg, seed=None) if "seed" in _SEGMENT_FIELDS else seg
-
-
 def first_change(old: tuple[Segment, ...], new: tuple[Segment, ...]) -> int | None:
     """The index of the first segment that differs between two chains (None: the same).
     A segment's own seed does not count: the panel's segments carry none, a regenerated
     take's segment its new one."""
     for i, (a, b) in enumerate(zip(old, new)):
-        if _unseeded(a) != _unseeded(b):
+        if replace(a, seed=None) != replace(b, seed=None):
             return i
     return None if len(old) == len(new) else min(len(old), len(new))
 
