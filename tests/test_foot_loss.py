@@ -69,8 +69,6 @@ def test_foot_joints_are_ankles_and_toes():
 
 
 def test_decoder_only_fine_tune_keeps_the_tokens_and_trains_the_decoder(tmp_path):
-    import dataclasses
-
     from safetensors.torch import load_file
 
     from test_train import make_dataset, opts, tiny_config
@@ -82,14 +80,20 @@ def test_decoder_only_fine_tune_keeps_the_tokens_and_trains_the_decoder(tmp_path
     base = tiny_config()
     (tmp_path / "a.json").write_text(json.dumps(base.to_dict()))
     assert T.train(opts("vq", data, tmp_path / "first", config=str(tmp_path / "a.json"), steps=4))["finished"]
-    feet = dataclasses.replace(base, vq=dataclasses.replace(base.vq, foot_weight=1.0),
-                               dmd=dataclasses.replace(base.dmd, foot_weight=1.0))
-    (tmp_path / "b.json").write_text(json.dumps(feet.to_dict()))
     with pytest.raises(UDEError, match="--init"):
-        T.train(opts("vq", data, tmp_path / "x", config=str(tmp_path / "b.json"), steps=1, decoder_only=True))
-    r = T.train(opts("vq", data, tmp_path / "ft", config=str(tmp_path / "b.json"), init=str(tmp_path / "first"),
-                     steps=6, val_every=3, decoder_only=True))
+        T.train(opts("vq", data, tmp_path / "x", config=str(tmp_path / "a.json"), steps=1, decoder_only=True))
+    # a bundle's retrieval index stays: its tokens are still the VQ's
+    from safetensors.torch import save_file
+
+    from ude_core.models.bundle import _read_safetensors
+
+    shutil.copytree(tmp_path / "first", tmp_path / "ft", ignore=shutil.ignore_patterns("train"))
+    stats = {**_read_safetensors(tmp_path / "first/stats.safetensors"), "retrieval_lengths": torch.ones(3)}
+    save_file(stats, str(tmp_path / "ft/stats.safetensors"))
+    r = T.train(opts("vq", data, tmp_path / "ft", init=str(tmp_path / "first"), steps=6, val_every=3,
+                     decoder_only=True, foot_weight=1.0))
     assert r["finished"]
+    assert "retrieval_lengths" in _read_safetensors(tmp_path / "ft/stats.safetensors")
     before, after = load_file(str(tmp_path / "first/vq.safetensors")), load_file(str(tmp_path / "ft/vq.safetensors"))
     for k in before:
         if k.startswith(("encoder.", "quantizer.")):
@@ -101,7 +105,7 @@ def test_decoder_only_fine_tune_keeps_the_tokens_and_trains_the_decoder(tmp_path
         logged = list(csv.DictReader(f))
     assert any(row["foot_contact"] for row in logged) and any(row["val_foot_contact"] for row in logged)
     # the DMD learns the same terms on its predicted x0
-    assert T.train(opts("dmd", data, tmp_path / "ft", steps=4))["finished"]
+    assert T.train(opts("dmd", data, tmp_path / "ft", steps=4, foot_weight=1.0))["finished"]
     with open(tmp_path / "ft/train/dmd/log.csv", newline="") as f:
         assert any(row["foot_contact"] for row in csv.DictReader(f))
     shutil.rmtree(tmp_path / "first")

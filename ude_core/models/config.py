@@ -44,7 +44,6 @@ class VQConfig:
     beta: float = 1.0          # commitment weight (paper and release: 1)
     vel_weight: float = 0.5    # velocity reconstruction term; not in the paper, reduces jitter
     root_weight: float = 1.0   # weight of the first 3 channels (the root) in both terms; see vq.py
-    foot_weight: float = 0.0   # training only: the feet's contact and velocity terms (ude_research.train.foot_loss)
     restart_pool: int = 4096   # recent encoder outputs kept to revive dead codes
     dropout: float = 0.0
 
@@ -107,7 +106,6 @@ class DMDConfig:
     frame_condition: bool = False  # also add each token's encoding to its frames (the paper: pooled only)
     vel_weight: float = 0.0    # velocity term on the predicted x0 (not in the paper; against jitter)
     root_weight: float = 1.0   # loss weight of the root channels, as vq.root_weight (not in the paper)
-    foot_weight: float = 0.0   # training only: the feet's terms on the predicted x0, as vq.foot_weight
     # Sample with the root channels held to the VQ decoder's reading of the same tokens (not
     # in the paper): the DMD alone drifts towards the data's common forward travel.
     vq_root: bool = False

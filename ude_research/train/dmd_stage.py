@@ -1,5 +1,5 @@
-"""The DMD stage: the diffusion decoder on (tokens, frames) windows; with `dmd.foot_weight`
-in the config, the feet's contact and velocity terms (foot_loss.py) on its predicted x0."""
+"""The DMD stage: the diffusion decoder on (tokens, frames) windows; with `--foot-weight`,
+the feet's contact and velocity terms (foot_loss.py) on its predicted x0."""
 
 from __future__ import annotations
 
@@ -43,7 +43,7 @@ class DMDStage:
 
     def _foot_terms(self, x0, mask):
         """x0_terms for the diffusion loss where the config asks for the feet's terms."""
-        weight = self.run.cfg.dmd.foot_weight
+        weight = self.run.opts.foot_weight
         if weight <= 0:
             return None
         from ude_research.train.foot_loss import foot_loss

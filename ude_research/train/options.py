@@ -55,13 +55,14 @@ class TrainOptions:
     init: str | None = None          # fine-tuning: a fresh stage starts from this bundle's weights
     balance: float = 0.0             # clips drawn with weight (clips in their stratum) ** -balance
     decoder_only: bool = False       # vq: train the decoder alone; the encoder and codebook, so the tokens, stay
+    foot_weight: float = 0.0         # vq, dmd: the feet's contact and velocity terms (foot_loss.py)
 
 
 # The options that shape what a run learns; state.json keeps them so that a bundle can say how
 # it was made and a resume with other ones is pointed out (device, paths, logging are left out).
 RECIPE = ("steps", "batch", "lr", "warmup", "schedule", "window", "seed", "adv", "adv_start",
           "audio_ratio", "audio_batch", "token_stride", "restart_every", "grad_clip",
-          "weight_decay", "init", "balance", "decoder_only")
+          "weight_decay", "init", "balance", "decoder_only", "foot_weight")
 
 
 def recipe(opts: TrainOptions) -> dict:

@@ -290,7 +290,8 @@ def model_card(run) -> str:
 def export_stage(run, modules: dict, card: str, extra_stats: dict | None = None) -> None:
     """Write this stage's `modules` into the bundle at --out; the other modules stay as they are.
     `extra_stats` (the UTT's retrieval index) joins the dataset's normalisation; a bundle's
-    earlier ones are kept, unless a new VQ makes their tokens meaningless.
+    earlier ones are kept, unless a new VQ makes their tokens meaningless (a VQ trained with
+    --decoder-only keeps its tokens).
 
     save_bundle replaces its whole folder, which would take train/ with it, so the stage's
     files are built as a bundle beside the training state and moved in one by one (each
@@ -301,7 +302,7 @@ def export_stage(run, modules: dict, card: str, extra_stats: dict | None = None)
 
     stats = default_stats(run.cfg)
     old = run.out / "stats.safetensors"
-    if old.is_file() and "vq" not in modules:
+    if old.is_file() and ("vq" not in modules or run.opts.decoder_only):  # --decoder-only keeps the tokens
         stats.update({k: v for k, v in _read_safetensors(old).items() if k.startswith("retrieval_")})
     stats.update({k: np.asarray(v, np.float32) for k, v in run.ds.stats.items()})
     stats.update(extra_stats or {})

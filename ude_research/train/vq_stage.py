@@ -1,6 +1,6 @@
 """The VQ stage: the motion codebook (MQ) on random windows.
 
-With `vq.foot_weight` in the config the decoder also learns the feet's contact and velocity
+With `--foot-weight` the decoder also learns the feet's contact and velocity
 terms (foot_loss.py). `--decoder-only` (with `--init`) trains the decoder alone: the encoder
 and the codebook stay as they were, so every token, and the UTT and DMD trained on them,
 stay valid, and the decoder learns to turn the same tokens into feet that do not slide.
@@ -43,7 +43,7 @@ class VQStage:
         self.model = run.dist.wrap(self.vq)
         self.modules = {"vq": self.vq}
         self.optimizers = {"vq": make_optimizer(self.vq, run.lr, run.opts.weight_decay)}
-        self.foot_weight = cfg.vq.foot_weight
+        self.foot_weight = run.opts.foot_weight
         self.norm = tuple(torch.from_numpy(np.asarray(ds.stats[k], np.float32)).to(run.dist.device)
                           for k in ("motion_mean", "motion_std"))
         self.counts = torch.zeros(cfg.codebook_size, device=run.dist.device)
