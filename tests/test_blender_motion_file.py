@@ -118,3 +118,18 @@ def test_batch_refuses_a_regenerating_job_with_a_pointer(fake, tmp_path, capsys)
     (tmp_path / "j.toml").write_text('[[jobs]]\nout = "b.blend"\nfrom = "a.npz"\nregenerate = 2\n')
     assert batch.main(["--job", str(tmp_path / "j.toml")]) == 2
     assert "put the motion it writes onto a rig with --motion" in capsys.readouterr().err
+
+
+def test_refused_while_a_generation_runs(fake, monkeypatch, tmp_path):
+    """The running generation will write onto the rig: a file applied now would race it."""
+    from ude_blender import ops
+
+    scene = bpy.context.scene
+    add_text(scene, "a person walks", 1.0)
+    tb.use_fake_pipeline(monkeypatch, delay=0.5)
+    assert bpy.ops.ude.generate(threaded=True) == {"FINISHED"}
+    assert ops.SESSION.busy()
+    with pytest.raises(RuntimeError, match="a generation is running"):
+        bpy.ops.ude.apply_motion_file(filepath=str(tmp_path / "any.bvh"))
+    tb.run_timer(ops._drain)
+    assert not status().running and not status().error, status().error

@@ -69,6 +69,9 @@ class UDE_OT_apply_motion_file(bpy.types.Operator):
         return {"RUNNING_MODAL"}
 
     def execute(self, context):
+        if ops.SESSION.busy():  # the running generation would then write onto the same rig
+            self.report({"ERROR"}, "a generation is running: wait for it or cancel it, then apply the file")
+            return {"CANCELLED"}
         status = context.window_manager.ude_status
         status.error = status.info = ""
         path = bpy.path.abspath(self.filepath)
