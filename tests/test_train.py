@@ -432,3 +432,31 @@ def test_utt_with_retrieval_music_prompts_and_beats_ships_its_index(trained, dat
     sf.write(tmp_path / "song.wav", y, sr)
     (m,) = pipe.generate([Segment("audio", path=str(tmp_path / "song.wav"), prompt="a person walks to the beat")])
     assert m.num_frames == 60 and np.isfinite(m.poses).all()
+
+
+def test_text_windows_skip_warped_music_pairings_but_dance(data, config_file, minilm, tmp_path, monkeypatch):
+    """A pairing is its clip warped to a song's tempo: its text no longer tells its pace, so
+    only dance pairings (and clips as captured) feed text windows; music windows take all."""
+    from ude_research.train.utt_stage import UTTStage
+
+    shutil.copytree(data, tmp_path / "d")
+    meta = json.loads((tmp_path / "d/clips.json").read_text())
+    for c in meta["clips"]:
+        if c["name"] == "clip4":  # a clip with music and texts
+            c["tags"] = {"content": "dance-short"}
+    (tmp_path / "d/clips.json").write_text(json.dumps(meta))
+    out = tmp_path / "m"
+    T.train(opts("vq", tmp_path / "d", out, config=str(config_file), steps=1))
+    pools = {}
+    real_init = UTTStage.__init__
+
+    def spy(self, run, vq_key):
+        real_init(self, run, vq_key)
+        pools.update({k: {run.ds.clips[i].name for i in v} for k, v in self.pools.items()})
+    monkeypatch.setattr(UTTStage, "__init__", spy)
+    T.train(opts("utt", tmp_path / "d", out, steps=1, adv=False, text_encoder=minilm))
+    ds = MotionDataset.load(tmp_path / "d")
+    music = {c.name for c in ds.split("train") if c.has_audio}
+    captured = {c.name for c in ds.split("train") if c.texts and not c.has_audio}
+    assert "clip4" in pools["train", "text"] and not (music - {"clip4"}) & pools["train", "text"]
+    assert captured <= pools["train", "text"] and pools["train", "audio"] == music

@@ -1,5 +1,8 @@
 """The UTT stage: MATE + UTT by teacher forcing, then with the discriminator.
 
+Text windows come from clips as captured and from dance's music pairings; the other
+pairings, time-warped to a song, teach only music (see UTTStage.__init__).
+
 With the UTT's additions switched on in the config:
 - `retrieval`: the stage builds the retrieval index from the train clips (their first
   window's tokens, their texts' mean sentence embedding) and ships it in the bundle's
@@ -97,6 +100,13 @@ class UTTStage:
         self.run, cfg, ds = run, run.cfg, run.ds
         data = TokenData(run, vq_key)
         self.tok, self.pools = data.tok, data.pools
+        # A music pairing is its clip warped to a song's tempo: a run slowed to 1.6 m/s that
+        # still says "runs fast" teaches the words a pace they do not mean. So text windows
+        # take clips as captured; dance, whose words say nothing of its pace and most of
+        # whose motion is in the pairings, keeps them.
+        for s in ("train", "val"):
+            self.pools[s, "text"] = [i for i in self.pools[s, "text"]
+                                     if not ds.clips[i].has_audio or is_dance(ds.clips[i])]
         ratio = min(max(run.opts.audio_ratio, 0.0), 1.0)
         for s in ("train", "val"):  # --audio-ratio 0 or 1 trains (and validates) one modality only
             if ratio == 0.0:
