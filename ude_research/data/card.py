@@ -37,12 +37,15 @@ def data_card(r: dict) -> str:
             "Split 85/7.5/7.5 by clip, stratified by content label; mirrors and music pairings stay in their "
             "original's split.", "",
             "## Text descriptions", "",
-            "Built from the labels: Bandai content + style in several phrasings (e.g. \"an elderly person waves "
-            "with the right hand\", \"someone walks backwards, looking tired\"), CMU's descriptions turned into "
-            "sentences. Some phrasings (\"a clip of ...\", \"in this clip, ...\", \"the subject ...\") are held out of "
-            "training and appear only in val/test clips (tags.heldout_texts), to test "
-            "generalisation to unseen wordings. The vocabulary is small (25 Bandai actions, 19 styles and "
-            "CMU's descriptions): prompts far from it will not be understood well.", "",
+            "Each Bandai clip has 16 descriptions: 5 from its content and style labels, 8 in the words people "
+            "type (ude_research/data/phrasings.py: 20-27 verb phrases per kind, 32 subjects such as \"my "
+            "character\" or \"a dancer\", commands such as \"kick!\", body-part wording, small typos), and 3 "
+            "computed from the clip's own motion (ude_research/data/motion_texts.py: speed, direction and turns, "
+            "the limb used, crouching, jumping, leaning, its length); CMU clips get CMU's description and the "
+            "motion's sentences. Some phrasings (\"a clip of ...\", \"in this clip, ...\", \"the subject ...\") "
+            "are held out of training and appear only in val/test clips (tags.heldout_texts). The motions are "
+            "still only what the data shows (25 Bandai actions in 19 styles, CMU's clips): one kick clip and two "
+            "punches, for instance.", "",
             "## Music pairing", ""]
     m = r["music"]
     if m.get("pairs"):
