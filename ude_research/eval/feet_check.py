@@ -23,7 +23,6 @@ a knee bends backwards).
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 import numpy as np
@@ -142,7 +141,9 @@ def main() -> int:
         results["real walks and runs"] = summary(rows["real steps"])
     print(table(results), end="")
     if a.json:
-        Path(a.json).write_text(json.dumps(results, indent=1))
+        from ude_research.eval.evaluate import write_json
+
+        write_json(results, a.json)  # atomic: a stopped run leaves no half file
     return 0
 
 

@@ -360,7 +360,9 @@ def main(argv=None) -> int:
     result = run(a.model, a.seeds, a.seconds, a.kinds, a.limit_per_kind, a.evaluator, a.data, a.decoder, a.cache)
     print(table(result))
     if a.json:
-        Path(a.json).write_text(json.dumps(result, indent=1))
+        from ude_research.eval.evaluate import write_json
+
+        write_json(result, a.json)  # atomic: a stopped run leaves no half file
     return 0
 
 

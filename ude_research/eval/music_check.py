@@ -56,7 +56,6 @@ motion stays on the beat (pace on tempo >= 90 %).
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import tempfile
 import time
@@ -663,7 +662,9 @@ def main(argv=None) -> int:
     result = run(a.model, a.songs, a.seconds, a.samples, False if a.no_read else a.evaluator, a.data, a.prompts)
     print(table(result))
     if a.json:
-        Path(a.json).write_text(json.dumps(result, indent=1))
+        from ude_research.eval.evaluate import write_json
+
+        write_json(result, a.json)  # atomic: a stopped run leaves no half file
     return 0
 
 
