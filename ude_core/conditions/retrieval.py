@@ -56,14 +56,28 @@ class RetrievalIndex:
     def to(self, device) -> "RetrievalIndex":
         return RetrievalIndex(*(t.to(device) for t in (self.embeddings, self.tokens, self.lengths, self.groups)))
 
-    def nearest(self, query: torch.Tensor, k: int, exclude_groups: torch.Tensor | None = None) -> torch.Tensor:
+    def nearest(self, query: torch.Tensor, k: int, exclude_groups: torch.Tensor | None = None,
+                distinct: bool = False) -> torch.Tensor:
         """(B, D) unit queries -> (B, k) entry indices, nearest first; an entry whose group
-        is the query's `exclude_groups` entry (B,) is never returned."""
+        is the query's `exclude_groups` entry (B,) is never returned. distinct: each entry
+        from another group than those before it, so that a clip's mirror, which shares its
+        descriptions, does not take the second slot (while groups last)."""
+        groups = self.groups.to(query.device)
         scores = query.float() @ self.embeddings.T.to(query.device)
         if exclude_groups is not None:
-            same = self.groups.to(query.device)[None] == exclude_groups.to(query.device)[:, None]
-            scores = scores.masked_fill(same, float("-inf"))
-        return scores.topk(min(k, scores.shape[1]), dim=1).indices
+            scores = scores.masked_fill(groups[None] == exclude_groups.to(query.device)[:, None], float("-inf"))
+        k = min(k, scores.shape[1])
+        if not distinct:
+            return scores.topk(k, dim=1).indices
+        picks, rows = [], torch.arange(scores.shape[0], device=query.device)
+        for _ in range(k):
+            best = scores.argmax(1)
+            picks.append(best)
+            scores[rows, best] = float("-inf")  # never the same entry twice
+            taken = groups[None] == groups[best][:, None]
+            left = (torch.isfinite(scores) & ~taken).any(1, keepdim=True)
+            scores = scores.masked_fill(taken & left, float("-inf"))  # another group while one is left
+        return torch.stack(picks, dim=1)
 
     def gather(self, entries: torch.Tensor, keep: torch.Tensor | None = None):
         """(B, k) entry indices -> tokens (B, k, R) and their mask (B, k, R); rows where

@@ -157,7 +157,8 @@ class UDEPipeline:
             glob, seq, mask = self.bundle.mate(hidden.float(), mask, "text")
         kw = {}
         if self.retrieval is not None:
-            entries = self.retrieval.nearest(sentence_embedding(hidden.float(), mask), self.config.utt.retrieval)
+            entries = self.retrieval.nearest(sentence_embedding(hidden.float(), mask), self.config.utt.retrieval,
+                                             distinct=self.config.utt.retrieval_distinct)
             tokens, rmask = self.retrieval.gather(entries)
             kw["retrieved"] = (tokens.expand(batch, -1, -1), rmask.expand(batch, -1, -1))
         return glob.expand(batch, -1), seq.expand(batch, -1, -1), mask.expand(batch, -1), kw

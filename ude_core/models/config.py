@@ -76,6 +76,9 @@ class UTTConfig:
     # of the `retrieval` training clips nearest the prompt join the condition; 0 = off.
     retrieval: int = 0
     retrieval_tokens: int = 40  # tokens kept per retrieved clip (8 s)
+    # the k retrieved clips come from k different original clips (False: a clip and its
+    # mirror may fill two slots, as the first retrieval models were trained)
+    retrieval_distinct: bool = False
     # Not in the paper: a music segment may carry a prompt; its MATE text vector joins glob'.
     audio_prompt: bool = False
     # Not in the paper: beat phase and beat interval of the music under each token slot

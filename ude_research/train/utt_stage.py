@@ -7,7 +7,10 @@ With the UTT's additions switched on in the config:
 - `retrieval`: the stage builds the retrieval index from the train clips (their first
   window's tokens, their texts' mean sentence embedding) and ships it in the bundle's
   stats; each text window is shown the clips nearest its text, never its own clip or its
-  mirror, and a tenth of the windows none, so that the model works without as well.
+  mirror, and a tenth of the windows none, so that the model works without as well. A
+  quarter of the windows that see retrieved clips get a text that names no action
+  (BLIND_TEXT), so that the model learns to read the action from them: at generation the retrieved clips are often
+  right where an unseen wording is not understood.
 - `audio_prompt`: a music window of a walk or run always carries one of its clip's texts
   as prompt, a dance window half of the time; so music alone means dance, and a prompt can
   ask for a walk to the beat. Prompted windows get retrieval by their prompt.
@@ -25,6 +28,11 @@ from ude_research.train.tokens import TokenData, pick_rows, token_batch
 
 
 RETRIEVAL_DROP = 0.1  # share of windows trained without retrieved clips
+TEXT_DROP = 0.25  # share of the windows with retrieved clips that see BLIND_TEXT
+BLIND_TEXT = "a person"
+# An index entry shorter than 2 s (a one-second run) shows a 4-second prompt too little of
+# its action; the raises that short have longer takes in the index.
+RETRIEVAL_MIN_TOKENS = 10
 DANCE_PROMPT = 0.5  # share of dance music windows that carry their clip's text as prompt
 
 
@@ -158,14 +166,15 @@ class UTTStage:
         from ude_research.train.run import say
 
         ds, r = self.run.ds, self.run.cfg.utt.retrieval_tokens
-        clips = [i for i in self.pools["train", "text"] if not ds.clips[i].has_audio]
+        clips = [i for i in self.pools["train", "text"] if not ds.clips[i].has_audio
+                 and ds.clips[i].length // self.run.cfg.downsample >= RETRIEVAL_MIN_TOKENS]
         if not clips or self.texts is None:
             raise UDEError("utt.retrieval needs train clips with texts")
         # encoding every text takes minutes on a CPU: a resume reuses the index while the
         # dataset, the tokens and the text encoder stay the same
         cache = self.run.out / "train" / "retrieval.npz"
         with np.load(self.run.out / "train" / "tokens.npz", allow_pickle=False) as z:
-            key = f"{z['key']}:{self.run.cfg.text_encoder}:{r}:{len(clips)}"
+            key = f"{z['key']}:{self.run.cfg.text_encoder}:{r}:{len(clips)}:middle"
         if cache.is_file():
             with np.load(cache, allow_pickle=False) as z:
                 if str(z["key"]) == key:
@@ -177,7 +186,9 @@ class UTTStage:
         for k, ci in enumerate(clips):
             texts = [t for t in ds.clips[ci].texts if t.strip()]
             emb.append(torch.nn.functional.normalize(self.texts.sentences(texts).mean(0), dim=0))
-            row = int(self.tok.rows(ci)[0])
+            # the middle window: a long clip (a minute of dance) often starts standing still
+            rows = self.tok.rows(ci)
+            row = int(rows[len(rows) // 2])
             t = self.tok.tokens[self.tok.table[row, 2]:self.tok.table[row, 2] + self.tok.table[row, 3]][:r]
             tokens[k, :len(t)] = torch.from_numpy(np.asarray(t, np.int64))
             lengths.append(len(t))
@@ -198,7 +209,8 @@ class UTTStage:
         if self.index is None:
             return None
         own = torch.tensor([self.group[ci] for ci in clip_ids])
-        entries = self.index.nearest(self.texts.sentences(texts), self.run.cfg.utt.retrieval, own)
+        entries = self.index.nearest(self.texts.sentences(texts), self.run.cfg.utt.retrieval, own,
+                                     distinct=self.run.cfg.utt.retrieval_distinct)
         tokens, mask = self.index.gather(entries, torch.as_tensor(keep))
         return tokens.to(self.run.dist.device), mask.to(self.run.dist.device)
 
@@ -225,6 +237,9 @@ class UTTStage:
             texts = self._texts(spans, rng)
             keep = np.ones(len(texts), bool) if rng is None else rng.random(len(texts)) >= RETRIEVAL_DROP
             extra["retrieved"] = self._retrieved(texts, clip_ids, keep)
+            if self.index is not None and rng is not None:
+                blind = keep & (rng.random(len(texts)) < TEXT_DROP)
+                texts = [BLIND_TEXT if b else t for t, b in zip(texts, blind)]
             return (*self.texts.batch(texts, dev), extra)
         from ude_core.conditions.audio import BEAT_COLUMN
         from ude_core.models.utt import beat_slots
