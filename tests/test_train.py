@@ -408,6 +408,7 @@ def test_utt_with_retrieval_music_prompts_and_beats_ships_its_index(trained, dat
     from ude_core.conditions.retrieval import RetrievalIndex
     from ude_core.inference.job import Segment
     from ude_core.inference.pipeline import UDEPipeline
+    from ude_research.train.utt_stage import RETRIEVAL_MIN_TOKENS
 
     out, _ = trained
     cfg = tiny_config()
@@ -421,9 +422,17 @@ def test_utt_with_retrieval_music_prompts_and_beats_ships_its_index(trained, dat
     bundle = load_bundle(ft)
     index = RetrievalIndex.from_stats(bundle.stats)
     ds = MotionDataset.load(data)
-    plain = [c for c in ds.split("train") if c.texts and not c.has_audio]
-    assert index is not None and len(index.embeddings) == len(plain)
+    plain = [ds.clips.index(c) for c in ds.split("train") if c.texts and not c.has_audio]
+    entries = [ci for ci in plain if ds.clips[ci].length // cfg.downsample >= RETRIEVAL_MIN_TOKENS]
+    assert index is not None and len(index.embeddings) == len(entries)
     assert int(index.lengths.max()) <= 8 and int(index.tokens.max()) < cfg.codebook_size
+    with np.load(ft / "train" / "tokens.npz") as z:  # each entry: its clip's middle window
+        table, flat = z["table"], z["tokens"]
+    assert any((table[:, 0] == ci).sum() > 2 for ci in entries)  # clips longer than a window
+    for k, ci in enumerate(entries):
+        rows = np.flatnonzero(table[:, 0] == ci)
+        _, _, at, n = table[rows[len(rows) // 2]]
+        assert index.tokens[k, :index.lengths[k]].tolist() == flat[at:at + n][:8].tolist()
     pipe = UDEPipeline(bundle, text_encoder=minilm)
     (m,) = pipe.text("a person walks forward", seconds=2.0)
     assert m.num_frames == 40 and np.isfinite(m.poses).all()

@@ -98,6 +98,21 @@ def test_audio_slots_append_the_beat_columns():
     assert torch.equal(out[..., W:], beats)
 
 
+def test_distinct_retrieval_takes_each_slot_from_another_original_clip():
+    """A clip and its mirror share descriptions, so they are nearest together; distinct
+    retrieval gives the second slot to the next original clip, and repeats a group only
+    when no other is left."""
+    emb = torch.nn.functional.normalize(torch.tensor([[1.0, 0, 0], [1.0, 0, 0], [0.8, 0.2, 0], [0, 1.0, 0]]), dim=1)
+    index = RetrievalIndex(emb, torch.zeros(4, 2, dtype=torch.long), torch.full((4,), 2), torch.tensor([0, 0, 1, 2]))
+    q = torch.tensor([[1.0, 0, 0], [0, 1.0, 0]])
+    assert sorted(index.nearest(q, 2).tolist()[0]) == [0, 1]  # tied: a clip and its mirror
+    assert index.nearest(q, 2, distinct=True).tolist() == [[0, 2], [3, 2]]
+    assert index.nearest(q, 3, distinct=True).tolist() == [[0, 2, 3], [3, 2, 0]]
+    assert index.nearest(q[:1], 2, torch.tensor([1]), distinct=True).tolist() == [[0, 3]]
+    one = RetrievalIndex(emb[:2], torch.zeros(2, 2, dtype=torch.long), torch.full((2,), 2), torch.tensor([0, 0]))
+    assert one.nearest(q[:1], 2, distinct=True).tolist() == [[0, 1]]  # one group: its other entry
+
+
 def test_retrieval_index_excludes_the_querys_own_group_and_round_trips():
     emb = torch.nn.functional.normalize(torch.tensor([[1.0, 0, 0], [0.9, 0.1, 0], [0, 1.0, 0], [0, 0, 1.0]]), dim=1)
     index = RetrievalIndex(emb, torch.arange(12).view(4, 3), torch.tensor([3, 2, 3, 1]), torch.tensor([0, 0, 1, 2]))

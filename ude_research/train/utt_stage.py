@@ -33,6 +33,7 @@ BLIND_TEXT = "a person"
 # An index entry shorter than 2 s (a one-second run) shows a 4-second prompt too little of
 # its action; the raises that short have longer takes in the index.
 RETRIEVAL_MIN_TOKENS = 10
+TEXT_MIN_TOKENS = 8  # text windows take clips of at least 1.6 s (see UTTStage.__init__)
 DANCE_PROMPT = 0.5  # share of dance music windows that carry their clip's text as prompt
 
 
@@ -112,9 +113,12 @@ class UTTStage:
         # still says "runs fast" teaches the words a pace they do not mean. So text windows
         # take clips as captured; dance, whose words say nothing of its pace and most of
         # whose motion is in the pairings, keeps them.
+        # A clip under 1.6 s (CMU's one-second runs, "a person runs") teaches its words only
+        # the first steps of a prompt's seconds, and the model then wanders off for the rest.
         for s in ("train", "val"):
             self.pools[s, "text"] = [i for i in self.pools[s, "text"]
-                                     if not ds.clips[i].has_audio or is_dance(ds.clips[i])]
+                                     if (not ds.clips[i].has_audio or is_dance(ds.clips[i]))
+                                     and ds.clips[i].length // cfg.downsample >= TEXT_MIN_TOKENS]
         ratio = min(max(run.opts.audio_ratio, 0.0), 1.0)
         for s in ("train", "val"):  # --audio-ratio 0 or 1 trains (and validates) one modality only
             if ratio == 0.0:
