@@ -445,7 +445,8 @@ def test_utt_with_retrieval_music_prompts_and_beats_ships_its_index(trained, dat
 
 def test_text_windows_skip_warped_music_pairings_but_dance(data, config_file, minilm, tmp_path, monkeypatch):
     """A pairing is its clip warped to a song's tempo: its text no longer tells its pace, so
-    only dance pairings (and clips as captured) feed text windows; music windows take all."""
+    only dance pairings (and clips as captured) feed text windows; music windows take all.
+    A clip under 1.6 s feeds no text window."""
     from ude_research.train.utt_stage import UTTStage
 
     shutil.copytree(data, tmp_path / "d")
@@ -453,6 +454,8 @@ def test_text_windows_skip_warped_music_pairings_but_dance(data, config_file, mi
     for c in meta["clips"]:
         if c["name"] == "clip4":  # a clip with music and texts
             c["tags"] = {"content": "dance-short"}
+    short = next(c for c in meta["clips"] if c["texts"] and c["audio_start"] == -1 and c["split"] == "train")
+    short["length"] = 28  # 7 tokens: under TEXT_MIN_TOKENS
     (tmp_path / "d/clips.json").write_text(json.dumps(meta))
     out = tmp_path / "m"
     T.train(opts("vq", tmp_path / "d", out, config=str(config_file), steps=1))
@@ -468,4 +471,5 @@ def test_text_windows_skip_warped_music_pairings_but_dance(data, config_file, mi
     music = {c.name for c in ds.split("train") if c.has_audio}
     captured = {c.name for c in ds.split("train") if c.texts and not c.has_audio}
     assert "clip4" in pools["train", "text"] and not (music - {"clip4"}) & pools["train", "text"]
-    assert captured <= pools["train", "text"] and pools["train", "audio"] == music
+    assert short["name"] not in pools["train", "text"]
+    assert captured - {short["name"]} <= pools["train", "text"] and pools["train", "audio"] == music
