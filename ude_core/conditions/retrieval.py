@@ -7,9 +7,10 @@ extra condition positions, and learns to borrow from them what the prompt asks f
 
 The index is part of a bundle's stats.safetensors (keys below): one entry per training
 clip (mirrors included, music pairings not), its embedding the normalised mean of its
-descriptions' sentence embeddings, its tokens the first `retrieval_tokens` of the clip.
-Entries of one original clip (the clip and its mirror) share a group, so that training
-never retrieves the clip it is learning to write.
+descriptions' sentence embeddings, its tokens `retrieval_tokens` of the clip (the
+training stage decides which: ude_research/train/utt_stage.py). Entries of one original
+clip (the clip and its mirror) share a group, so that training never retrieves the clip it
+is learning to write, and `utt.retrieval_distinct` fills each slot from another group.
 """
 
 from __future__ import annotations

@@ -4,13 +4,13 @@ Text windows come from clips as captured and from dance's music pairings; the ot
 pairings, time-warped to a song, teach only music (see UTTStage.__init__).
 
 With the UTT's additions switched on in the config:
-- `retrieval`: the stage builds the retrieval index from the train clips (their first
-  window's tokens, their texts' mean sentence embedding) and ships it in the bundle's
-  stats; each text window is shown the clips nearest its text, never its own clip or its
-  mirror, and a tenth of the windows none, so that the model works without as well. A
-  quarter of the windows that see retrieved clips get a text that names no action
-  (BLIND_TEXT), so that the model learns to read the action from them: at generation the retrieved clips are often
-  right where an unseen wording is not understood.
+- `retrieval`: the stage builds the retrieval index from the train clips of at least 2 s
+  (their middle window's tokens, their texts' mean sentence embedding) and ships it in the
+  bundle's stats; each text window is shown the clips nearest its text, never its own clip
+  or its mirror, and a tenth of the windows none, so that the model works without as well.
+  A quarter of the windows that see retrieved clips get a text that names no action
+  (BLIND_TEXT), so that the model learns to read the action from them: at generation the
+  retrieved clips are often right where an unseen wording is not understood.
 - `audio_prompt`: a music window of a walk or run always carries one of its clip's texts
   as prompt, a dance window half of the time; so music alone means dance, and a prompt can
   ask for a walk to the beat. Prompted windows get retrieval by their prompt.
