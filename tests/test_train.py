@@ -473,3 +473,28 @@ def test_text_windows_skip_warped_music_pairings_but_dance(data, config_file, mi
     assert "clip4" in pools["train", "text"] and not (music - {"clip4"}) & pools["train", "text"]
     assert short["name"] not in pools["train", "text"]
     assert captured - {short["name"]} <= pools["train", "text"] and pools["train", "audio"] == music
+
+
+def test_a_quarter_of_retrieved_text_windows_see_the_blind_text():
+    """Retrieval is by each window's own text; then about TEXT_DROP of the windows that see
+    retrieved clips get BLIND_TEXT instead, none without retrieval, none in validation."""
+    from types import SimpleNamespace
+
+    from ude_research.train import utt_stage as U
+
+    n, own = 4000, "a person kicks with the left leg"
+    seen = {}
+    stage = U.UTTStage.__new__(U.UTTStage)
+    stage.run = SimpleNamespace(ds=None, dist=SimpleNamespace(device="cpu"), cfg=None)
+    stage.index = object()
+    stage._texts = lambda spans, rng: [own] * len(spans)
+    stage._retrieved = lambda texts, ids, keep: seen.update(texts=list(texts), keep=keep.copy()) or "retrieved"
+    stage.texts = SimpleNamespace(batch=lambda texts, device: (texts, None))
+    spans = [(0, 0, 4)] * n
+    texts, _, extra = stage.condition("text", list(range(n)), spans, np.random.default_rng(0))
+    assert extra["retrieved"] == "retrieved" and seen["texts"] == [own] * n
+    blind = np.array([t == U.BLIND_TEXT for t in texts])
+    assert not (blind & ~seen["keep"]).any()
+    assert abs(blind[seen["keep"]].mean() - U.TEXT_DROP) < 0.03
+    texts, _, _ = stage.condition("text", list(range(n)), spans, None)
+    assert texts == [own] * n
