@@ -488,7 +488,7 @@ def test_a_quarter_of_retrieved_text_windows_see_the_blind_text():
     stage.run = SimpleNamespace(ds=None, dist=SimpleNamespace(device="cpu"), cfg=None)
     stage.index = object()
     stage._texts = lambda spans, rng: [own] * len(spans)
-    stage._retrieved = lambda texts, ids, keep: seen.update(texts=list(texts), keep=keep.copy()) or "retrieved"
+    stage._retrieved = lambda texts, ids, keep, own: seen.update(texts=list(texts), keep=keep.copy()) or "retrieved"
     stage.texts = SimpleNamespace(batch=lambda texts, device: (texts, None))
     spans = [(0, 0, 4)] * n
     texts, _, extra = stage.condition("text", list(range(n)), spans, np.random.default_rng(0))
@@ -498,3 +498,58 @@ def test_a_quarter_of_retrieved_text_windows_see_the_blind_text():
     assert abs(blind[seen["keep"]].mean() - U.TEXT_DROP) < 0.03
     texts, _, _ = stage.condition("text", list(range(n)), spans, None)
     assert texts == [own] * n
+
+
+def test_a_share_of_retrieved_text_windows_see_their_own_clip_first():
+    """In about SELF_SHARE of the windows that see retrieved clips, the first slot holds the
+    window's own clip as the index holds it (its middle window) and the nearest entry moves
+    to the second; the others, windows without retrieval and validation never see it."""
+    from types import SimpleNamespace
+
+    import torch
+
+    from ude_core.conditions.retrieval import RetrievalIndex
+    from ude_research.train import utt_stage as U
+    from ude_research.train.tokens import Tokens
+
+    # clip 0 (group 0) has three windows, tokens 10.., 20.., 30..; the index holds clips 1 and 2
+    table = np.array([[0, 0, 0, 4], [0, 8, 4, 4], [0, 16, 8, 4], [1, 0, 12, 4], [2, 0, 16, 4]])
+    flat = np.concatenate([np.arange(10, 14), np.arange(20, 24), np.arange(30, 34), np.full(4, 7), np.full(4, 8)])
+    stage = U.UTTStage.__new__(U.UTTStage)
+    stage.tok = Tokens(table, flat, {0: np.arange(3), 1: np.array([3]), 2: np.array([4])})
+    utt = SimpleNamespace(retrieval=2, retrieval_tokens=3, retrieval_distinct=True)
+    stage.run = SimpleNamespace(ds=None, dist=SimpleNamespace(device="cpu"), cfg=SimpleNamespace(utt=utt))
+    stage.group = [0, 1, 2]
+    stage.index = RetrievalIndex(torch.eye(2), torch.tensor([[7, 7, 7], [8, 8, 8]]), torch.tensor([3, 3]),
+                                 torch.tensor([1, 2]))
+    stage.texts = SimpleNamespace(sentences=lambda texts: torch.tensor([[1.0, 0.0]] * len(texts)),
+                                  batch=lambda texts, device: (texts, None))
+    stage._texts = lambda spans, rng: ["a person kicks"] * len(spans)
+    n = 4000
+    spans = [(0, 0, 4)] * n
+    _, _, extra = stage.condition("text", [0] * n, spans, np.random.default_rng(0))
+    tokens, mask = extra["retrieved"]
+    keep = mask.any(-1).any(-1).numpy()
+    own = (tokens[:, 0] == torch.tensor([20, 21, 22])).all(-1).numpy()
+    assert abs((~keep).mean() - U.RETRIEVAL_DROP) < 0.02 and not (own & ~keep).any()
+    assert abs(own[keep].mean() - U.SELF_SHARE) < 0.03
+    assert (tokens[own, 1] == 7).all() and mask[own].all()  # the nearest entry moves one slot on
+    plain = keep & ~own
+    assert (tokens[plain, 0] == 7).all() and (tokens[plain, 1] == 8).all()
+    _, _, extra = stage.condition("text", [0] * 4, spans[:4], None)
+    assert (extra["retrieved"][0][:, 0] == 7).all() and extra["retrieved"][1].all()
+
+
+def test_utt_beat_weight_adds_the_beat_loss_on_music_steps(data, config_file, minilm, tmp_path):
+    """--beat-weight: music steps log the beat loss and both windows' ratios, text steps
+    leave them empty, and the recipe keeps the weight."""
+    out = tmp_path / "m"
+    T.train(opts("vq", data, out, config=str(config_file), steps=1))
+    T.train(opts("utt", data, out, steps=6, adv=False, audio_ratio=0.5, beat_weight=1.0, log_every=1,
+                 text_encoder=minilm))
+    log = rows(out / "train" / "utt" / "log.csv")
+    music = [r for r in log if r["ce_audio"]]
+    assert music and all(r["beat"] and float(r["beat"]) >= 0 and 0 < float(r["beat_ratio_real"]) for r in music)
+    assert all(not r["beat"] for r in log if r["ce_text"])
+    state = json.loads((out / "train" / "utt" / "state.json").read_text())
+    assert state["recipe"]["beat_weight"] == 1.0

@@ -12,8 +12,8 @@ EXIT_STOPPED = 75  # EX_TEMPFAIL: stopped early with a checkpoint; run again to 
 COLUMNS = {
     "vq": ["loss", "rec", "vel", "codebook", "commit", "foot_contact", "foot_vel", "usage", "perplexity",
            "restarted", "val_loss", "val_rec", "val_usage", "val_foot_contact"],
-    "utt": ["loss", "ce_text", "acc_text", "ce_audio", "acc_audio", "adv_g", "adv_d",
-            "val_ce_text", "val_acc_text", "val_ce_audio", "val_acc_audio"],
+    "utt": ["loss", "ce_text", "acc_text", "ce_audio", "acc_audio", "adv_g", "adv_d", "beat", "beat_ratio",
+            "beat_ratio_real", "val_ce_text", "val_acc_text", "val_ce_audio", "val_acc_audio"],
     "dmd": ["loss", "foot_contact", "foot_vel", "val_loss"],
 }
 
@@ -56,13 +56,14 @@ class TrainOptions:
     balance: float = 0.0             # clips drawn with weight (clips in their stratum) ** -balance
     decoder_only: bool = False       # vq: train the decoder alone; the encoder and codebook, so the tokens, stay
     foot_weight: float = 0.0         # vq, dmd: the feet's contact and velocity terms (foot_loss.py)
+    beat_weight: float = 0.0         # utt: music steps' beat loss (beat_loss.py)
 
 
 # The options that shape what a run learns; state.json keeps them so that a bundle can say how
 # it was made and a resume with other ones is pointed out (device, paths, logging are left out).
 RECIPE = ("steps", "batch", "lr", "warmup", "schedule", "window", "seed", "adv", "adv_start",
           "audio_ratio", "audio_batch", "token_stride", "restart_every", "grad_clip",
-          "weight_decay", "init", "balance", "decoder_only", "foot_weight")
+          "weight_decay", "init", "balance", "decoder_only", "foot_weight", "beat_weight")
 
 
 def recipe(opts: TrainOptions) -> dict:

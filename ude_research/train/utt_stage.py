@@ -8,6 +8,8 @@ With the UTT's additions switched on in the config:
   (their middle window's tokens, their texts' mean sentence embedding) and ships it in the
   bundle's stats; each text window is shown the clips nearest its text, never its own clip
   or its mirror, and a tenth of the windows none, so that the model works without as well.
+  In SELF_SHARE of the others the own clip's entry takes the first slot, so that the model
+  learns to follow a retrieved clip that is the motion asked for.
   A quarter of the windows that see retrieved clips get a text that names no action
   (BLIND_TEXT), so that the model learns to read the action from them: at generation the
   retrieved clips are often right where an unseen wording is not understood.
@@ -15,6 +17,8 @@ With the UTT's additions switched on in the config:
   as prompt, a dance window half of the time; so music alone means dance, and a prompt can
   ask for a walk to the beat. Prompted windows get retrieval by their prompt.
 - `beat_features`: each music slot hears the beat phase of its clip's music.
+
+With `--beat-weight`, music steps also learn to slow on the beats (beat_loss.py).
 """
 
 from __future__ import annotations
@@ -33,6 +37,11 @@ BLIND_TEXT = "a person"
 # An index entry shorter than 2 s (a one-second run) shows a 4-second prompt too little of
 # its action; the raises that short have longer takes in the index.
 RETRIEVAL_MIN_TOKENS = 10
+# Share of the windows with retrieved clips whose first slot holds their own clip. Without
+# it the model never sees a retrieved clip that is the asked motion, and the rare kinds (one
+# kick, two punches) never even one of their kind: it learns to borrow little, while at
+# generation the nearest clip is most often right.
+SELF_SHARE = 0.3
 TEXT_MIN_TOKENS = 8  # text windows take clips of at least 1.6 s (see UTTStage.__init__)
 DANCE_PROMPT = 0.5  # share of dance music windows that carry their clip's text as prompt
 
@@ -158,6 +167,11 @@ class UTTStage:
         names = {g: k for k, g in enumerate(sorted(set(self.group)))}
         self.group = [names[g] for g in self.group]
         self.index = self._build_index() if cfg.utt.retrieval else None
+        self.beat_weight = run.opts.beat_weight if self.pools["train", "audio"] else 0.0
+        if self.beat_weight > 0 and cfg.frame_dim != 147:
+            raise UDEError(f"--beat-weight needs the rot6d layout (147 channels), the config has {cfg.frame_dim}")
+        self.norm = tuple(torch.from_numpy(np.asarray(ds.stats[k], np.float32)).to(dev)
+                          for k in ("motion_mean", "motion_std"))
         self.adv = run.opts.adv and cfg.utt.adv_weight > 0
         self.adv_start = run.opts.adv_start if run.opts.adv_start is not None else run.opts.steps // 5
         self.used_adv = False
@@ -190,11 +204,8 @@ class UTTStage:
         for k, ci in enumerate(clips):
             texts = [t for t in ds.clips[ci].texts if t.strip()]
             emb.append(torch.nn.functional.normalize(self.texts.sentences(texts).mean(0), dim=0))
-            # the middle window: a long clip (a minute of dance) often starts standing still
-            rows = self.tok.rows(ci)
-            row = int(rows[len(rows) // 2])
-            t = self.tok.tokens[self.tok.table[row, 2]:self.tok.table[row, 2] + self.tok.table[row, 3]][:r]
-            tokens[k, :len(t)] = torch.from_numpy(np.asarray(t, np.int64))
+            t = self._middle_tokens(ci)
+            tokens[k, :len(t)] = torch.from_numpy(t)
             lengths.append(len(t))
         index = RetrievalIndex(torch.stack(emb), tokens, torch.tensor(lengths),
                                torch.tensor([self.group[ci] for ci in clips]))
@@ -206,16 +217,30 @@ class UTTStage:
                                                   ("embeddings", "tokens", "lengths", "groups")})
         return index
 
-    def _retrieved(self, texts: list[str], clip_ids: list[int], keep):
-        """Retrieved tokens for the windows' texts, never from the window's own clip."""
+    def _middle_tokens(self, ci: int) -> np.ndarray:
+        """A clip's index entry: the tokens of its middle window (a long clip, a minute of
+        dance, often starts standing still), at most retrieval_tokens of them."""
+        rows = self.tok.rows(ci)
+        row = int(rows[len(rows) // 2])
+        start, count = self.tok.table[row, 2], self.tok.table[row, 3]
+        return np.asarray(self.tok.tokens[start:start + count][:self.run.cfg.utt.retrieval_tokens], np.int64)
+
+    def _retrieved(self, texts: list[str], clip_ids: list[int], keep, own=None):
+        """Retrieved tokens for the windows' texts, never from the window's own clip, except
+        where `own` (B,) is True: there the own clip's entry takes the first slot."""
         import torch
 
         if self.index is None:
             return None
-        own = torch.tensor([self.group[ci] for ci in clip_ids])
-        entries = self.index.nearest(self.texts.sentences(texts), self.run.cfg.utt.retrieval, own,
+        groups = torch.tensor([self.group[ci] for ci in clip_ids])
+        entries = self.index.nearest(self.texts.sentences(texts), self.run.cfg.utt.retrieval, groups,
                                      distinct=self.run.cfg.utt.retrieval_distinct)
         tokens, mask = self.index.gather(entries, torch.as_tensor(keep))
+        for i in np.flatnonzero(own if own is not None else []):
+            t = torch.from_numpy(self._middle_tokens(clip_ids[i]))
+            tokens[i, 1:], mask[i, 1:] = tokens[i, :-1].clone(), mask[i, :-1].clone()
+            tokens[i, 0], mask[i, 0] = 0, False
+            tokens[i, 0, :len(t)], mask[i, 0, :len(t)] = t, bool(keep[i])
         return tokens.to(self.run.dist.device), mask.to(self.run.dist.device)
 
     def _texts(self, spans, rng) -> list[str]:
@@ -240,7 +265,8 @@ class UTTStage:
         if modality == "text":
             texts = self._texts(spans, rng)
             keep = np.ones(len(texts), bool) if rng is None else rng.random(len(texts)) >= RETRIEVAL_DROP
-            extra["retrieved"] = self._retrieved(texts, clip_ids, keep)
+            own = None if rng is None else keep & (rng.random(len(texts)) < SELF_SHARE)
+            extra["retrieved"] = self._retrieved(texts, clip_ids, keep, own)
             if self.index is not None and rng is not None:
                 blind = keep & (rng.random(len(texts)) < TEXT_DROP)
                 texts = [BLIND_TEXT if b else t for t, b in zip(texts, blind)]
@@ -282,6 +308,20 @@ class UTTStage:
                 extra["retrieved"] = self._retrieved(texts, clip_ids, keep)
         return torch.from_numpy(audio).to(dev), torch.from_numpy(mask).to(dev), extra
 
+    def _beat_frames(self, spans, frames: int):
+        """(B, frames) True on each music window's motion frames nearest a beat of its music."""
+        import torch
+
+        from ude_core.conditions.audio import AUDIO_FRAMES_PER_MOTION_FRAME as PER, BEAT_COLUMN
+
+        ds, out = self.run.ds, torch.zeros(len(spans), frames, dtype=torch.bool)
+        for i, (ci, start, k) in enumerate(spans):
+            a = ds.clips[ci].audio_start + start * PER
+            column = np.asarray(ds.audio[a:a + k * self.run.cfg.downsample * PER, BEAT_COLUMN])
+            at = np.rint(np.flatnonzero(column > 0.5) / PER).astype(np.int64)
+            out[i, at[at < frames]] = True
+        return out.to(self.run.dist.device)
+
     def train_step(self, step: int, fresh_start: bool) -> dict:
         import torch
         import torch.nn.functional as F
@@ -301,13 +341,26 @@ class UTTStage:
         out = {f"ce_{modality}": ce, f"acc_{modality}": acc}
         loss = ce
         adv = self.adv and step >= self.adv_start
-        if adv:
-            self.used_adv = True
+        beat = modality == "audio" and self.beat_weight > 0
+        if adv or beat:
             # straight-through Gumbel-softmax: the decoder sees real codes, gradients the soft mix;
             # padding gets the real tokens on both sides so it tells the discriminator nothing
             probs = F.gumbel_softmax(logits, tau=1.0, hard=True)
             probs = torch.where(tmask[..., None], probs, F.one_hot(tokens, probs.shape[-1]).to(probs))
             fake = self.vq.decode_soft(probs)
+            with torch.no_grad():
+                # real side through the same decoder: the losses judge token sequences, not
+                # the VQ's reconstruction error, which the UTT cannot change
+                real = self.vq.decode(tokens)
+        if beat:
+            from ude_research.train.beat_loss import beat_loss
+
+            frames = tmask.repeat_interleave(run.cfg.downsample, dim=1)
+            terms = beat_loss(fake, real, self._beat_frames(spans, frames.shape[1]), frames, *self.norm)
+            loss = loss + self.beat_weight * terms["beat"]
+            out.update(terms)
+        if adv:
+            self.used_adv = True
             self.disc.requires_grad_(False)
             g_adv = generator_loss(self.disc(fake, glob.detach())[tmask])
             self.disc.requires_grad_(True)
@@ -315,10 +368,6 @@ class UTTStage:
             out["adv_g"] = g_adv
         optimizer_step(loss, self.gen_core, self.optimizers["gen"], run.opts.grad_clip)
         if adv:
-            with torch.no_grad():
-                # real side through the same decoder: the discriminator judges token sequences,
-                # not the VQ's reconstruction error, which the UTT cannot change
-                real = self.vq.decode(tokens)
             g = glob.detach()
             scores = self.disc_ddp(torch.cat([real, fake.detach()]), torch.cat([g, g]))
             r, f = scores.chunk(2)
