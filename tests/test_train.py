@@ -485,7 +485,8 @@ def test_a_quarter_of_retrieved_text_windows_see_the_blind_text():
     n, own = 4000, "a person kicks with the left leg"
     seen = {}
     stage = U.UTTStage.__new__(U.UTTStage)
-    stage.run = SimpleNamespace(ds=None, dist=SimpleNamespace(device="cpu"), cfg=None)
+    stage.run = SimpleNamespace(ds=None, dist=SimpleNamespace(device="cpu"), cfg=None,
+                                opts=SimpleNamespace(self_retrieval=0.0))
     stage.index = object()
     stage._texts = lambda spans, rng: [own] * len(spans)
     stage._retrieved = lambda texts, ids, keep, own: seen.update(texts=list(texts), keep=keep.copy()) or "retrieved"
@@ -501,9 +502,10 @@ def test_a_quarter_of_retrieved_text_windows_see_the_blind_text():
 
 
 def test_a_share_of_retrieved_text_windows_see_their_own_clip_first():
-    """In about SELF_SHARE of the windows that see retrieved clips, the first slot holds the
-    window's own clip as the index holds it (its middle window) and the nearest entry moves
-    to the second; the others, windows without retrieval and validation never see it."""
+    """With --self-retrieval 0.3, in about that share of the windows that see retrieved
+    clips the first slot holds the window's own clip as the index holds it (its middle
+    window) and the nearest entry moves to the second; the others, windows without
+    retrieval and validation never see it."""
     from types import SimpleNamespace
 
     import torch
@@ -518,7 +520,8 @@ def test_a_share_of_retrieved_text_windows_see_their_own_clip_first():
     stage = U.UTTStage.__new__(U.UTTStage)
     stage.tok = Tokens(table, flat, {0: np.arange(3), 1: np.array([3]), 2: np.array([4])})
     utt = SimpleNamespace(retrieval=2, retrieval_tokens=3, retrieval_distinct=True)
-    stage.run = SimpleNamespace(ds=None, dist=SimpleNamespace(device="cpu"), cfg=SimpleNamespace(utt=utt))
+    stage.run = SimpleNamespace(ds=None, dist=SimpleNamespace(device="cpu"), cfg=SimpleNamespace(utt=utt),
+                                opts=SimpleNamespace(self_retrieval=0.3))
     stage.group = [0, 1, 2]
     stage.index = RetrievalIndex(torch.eye(2), torch.tensor([[7, 7, 7], [8, 8, 8]]), torch.tensor([3, 3]),
                                  torch.tensor([1, 2]))
@@ -532,7 +535,7 @@ def test_a_share_of_retrieved_text_windows_see_their_own_clip_first():
     keep = mask.any(-1).any(-1).numpy()
     own = (tokens[:, 0] == torch.tensor([20, 21, 22])).all(-1).numpy()
     assert abs((~keep).mean() - U.RETRIEVAL_DROP) < 0.02 and not (own & ~keep).any()
-    assert abs(own[keep].mean() - U.SELF_SHARE) < 0.03
+    assert abs(own[keep].mean() - 0.3) < 0.03
     assert (tokens[own, 1] == 7).all() and mask[own].all()  # the nearest entry moves one slot on
     plain = keep & ~own
     assert (tokens[plain, 0] == 7).all() and (tokens[plain, 1] == 8).all()

@@ -227,6 +227,9 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
                    help="vq, dmd: weight of the feet's contact and velocity losses (default 0: off)")
     p.add_argument("--beat-weight", type=float, default=0.0,
                    help="utt: weight of the music steps' beat loss, the body slowing on the beats (default 0: off)")
+    p.add_argument("--self-retrieval", type=float, default=0.0, metavar="SHARE",
+                   help="utt with retrieval: share of the retrieved text windows whose first slot holds "
+                        "their own clip (default 0)")
     p.add_argument("--grad-clip", type=float, default=1.0)
     p.add_argument("--weight-decay", type=float, default=0.01)
     p.add_argument("--text-weights", help="CLIP ViT-B/32 weights, for a config with the CLIP text encoder")

@@ -8,8 +8,9 @@ With the UTT's additions switched on in the config:
   (their middle window's tokens, their texts' mean sentence embedding) and ships it in the
   bundle's stats; each text window is shown the clips nearest its text, never its own clip
   or its mirror, and a tenth of the windows none, so that the model works without as well.
-  In SELF_SHARE of the others the own clip's entry takes the first slot, so that the model
-  learns to follow a retrieved clip that is the motion asked for.
+  With `--self-retrieval SHARE`, in that share of the others the own clip's entry takes
+  the first slot: otherwise the model never sees a retrieved clip that is the motion asked
+  for, and the rare kinds (one kick, two punches) never even one of their kind.
   A quarter of the windows that see retrieved clips get a text that names no action
   (BLIND_TEXT), so that the model learns to read the action from them: at generation the
   retrieved clips are often right where an unseen wording is not understood.
@@ -37,11 +38,6 @@ BLIND_TEXT = "a person"
 # An index entry shorter than 2 s (a one-second run) shows a 4-second prompt too little of
 # its action; the raises that short have longer takes in the index.
 RETRIEVAL_MIN_TOKENS = 10
-# Share of the windows with retrieved clips whose first slot holds their own clip. Without
-# it the model never sees a retrieved clip that is the asked motion, and the rare kinds (one
-# kick, two punches) never even one of their kind: it learns to borrow little, while at
-# generation the nearest clip is most often right.
-SELF_SHARE = 0.3
 TEXT_MIN_TOKENS = 8  # text windows take clips of at least 1.6 s (see UTTStage.__init__)
 DANCE_PROMPT = 0.5  # share of dance music windows that carry their clip's text as prompt
 
@@ -265,7 +261,7 @@ class UTTStage:
         if modality == "text":
             texts = self._texts(spans, rng)
             keep = np.ones(len(texts), bool) if rng is None else rng.random(len(texts)) >= RETRIEVAL_DROP
-            own = None if rng is None else keep & (rng.random(len(texts)) < SELF_SHARE)
+            own = None if rng is None else keep & (rng.random(len(texts)) < self.run.opts.self_retrieval)
             extra["retrieved"] = self._retrieved(texts, clip_ids, keep, own)
             if self.index is not None and rng is not None:
                 blind = keep & (rng.random(len(texts)) < TEXT_DROP)
