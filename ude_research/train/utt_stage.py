@@ -261,7 +261,9 @@ class UTTStage:
         if modality == "text":
             texts = self._texts(spans, rng)
             keep = np.ones(len(texts), bool) if rng is None else rng.random(len(texts)) >= RETRIEVAL_DROP
-            own = None if rng is None else keep & (rng.random(len(texts)) < self.run.opts.self_retrieval)
+            share = self.run.opts.self_retrieval
+            # no draw at 0, so that a run without it takes the same random windows as before
+            own = None if rng is None or share <= 0 else keep & (rng.random(len(texts)) < share)
             extra["retrieved"] = self._retrieved(texts, clip_ids, keep, own)
             if self.index is not None and rng is not None:
                 blind = keep & (rng.random(len(texts)) < TEXT_DROP)
