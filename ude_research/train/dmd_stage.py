@@ -9,6 +9,7 @@ import numpy as np
 
 from ude_core.errors import UDEError
 from ude_research.data.dataset import stratum_weights
+from ude_research.train.foot_loss import motion_norm
 from ude_research.train.run import make_optimizer, optimizer_step
 from ude_research.train.tokens import TokenData, pick_rows, token_batch, window_frames
 
@@ -33,8 +34,7 @@ class DMDStage:
         self.model = run.dist.wrap(self.dmd)
         self.modules = {"dmd": self.dmd}
         self.optimizers = {"dmd": make_optimizer(self.dmd, run.lr, run.opts.weight_decay)}
-        self.norm = tuple(torch.from_numpy(np.asarray(run.ds.stats[k], np.float32)).to(run.dist.device)
-                          for k in ("motion_mean", "motion_std"))
+        self.norm = motion_norm(run)
         self.feet = {}
 
     def log_extra(self) -> dict:

@@ -26,6 +26,15 @@ CONTACT_HEIGHT = 0.05  # m above the joint's lowest point in the window
 CONTACT_SPEED = 0.3  # m/s over the floor; a planted real foot moves far less
 
 
+def motion_norm(run):
+    """The dataset's motion mean and std as (147,) tensors on the run's device: what the
+    losses here and in beat_loss.py need to turn normalised windows back into joints."""
+    import torch
+
+    return tuple(torch.from_numpy(np.asarray(run.ds.stats[k], np.float32)).to(run.dist.device)
+                 for k in ("motion_mean", "motion_std"))
+
+
 def joints_from_features(feats, skeleton=None):
     """rot6d features (B, T, 147), not normalised -> world joints (B, T, 24, 3), torch.
     The same path as `features.decode`: floor velocities turned by each frame's heading and

@@ -28,6 +28,7 @@ import numpy as np
 
 from ude_core.errors import UDEError
 from ude_research.data.dataset import stratum_weights
+from ude_research.train.foot_loss import motion_norm
 from ude_research.train.run import make_optimizer, optimizer_step
 from ude_research.train.tokens import TokenData, pick_rows, token_batch
 
@@ -166,8 +167,7 @@ class UTTStage:
         self.beat_weight = run.opts.beat_weight if self.pools["train", "audio"] else 0.0
         if self.beat_weight > 0 and cfg.frame_dim != 147:
             raise UDEError(f"--beat-weight needs the rot6d layout (147 channels), the config has {cfg.frame_dim}")
-        self.norm = tuple(torch.from_numpy(np.asarray(ds.stats[k], np.float32)).to(dev)
-                          for k in ("motion_mean", "motion_std"))
+        self.norm = motion_norm(run)
         self.adv = run.opts.adv and cfg.utt.adv_weight > 0
         self.adv_start = run.opts.adv_start if run.opts.adv_start is not None else run.opts.steps // 5
         self.used_adv = False
@@ -310,13 +310,14 @@ class UTTStage:
         """(B, frames) True on each music window's motion frames nearest a beat of its music."""
         import torch
 
-        from ude_core.conditions.audio import AUDIO_FRAMES_PER_MOTION_FRAME as PER, BEAT_COLUMN
+        from ude_core.conditions.audio import (AUDIO_FRAMES_PER_MOTION_FRAME as PER, BEAT_COLUMN,
+                                               audio_to_motion_frames)
 
         ds, out = self.run.ds, torch.zeros(len(spans), frames, dtype=torch.bool)
         for i, (ci, start, k) in enumerate(spans):
             a = ds.clips[ci].audio_start + start * PER
             column = np.asarray(ds.audio[a:a + k * self.run.cfg.downsample * PER, BEAT_COLUMN])
-            at = np.rint(np.flatnonzero(column > 0.5) / PER).astype(np.int64)
+            at = audio_to_motion_frames(np.flatnonzero(column > 0.5), self.run.cfg.fps)
             out[i, at[at < frames]] = True
         return out.to(self.run.dist.device)
 

@@ -13,6 +13,7 @@ import numpy as np
 from ude_core.errors import UDEError
 from ude_research.data.dataset import stratum_weights
 from ude_research.train.options import COLUMNS
+from ude_research.train.foot_loss import motion_norm
 from ude_research.train.run import make_optimizer, optimizer_step
 
 
@@ -44,8 +45,7 @@ class VQStage:
         self.modules = {"vq": self.vq}
         self.optimizers = {"vq": make_optimizer(self.vq, run.lr, run.opts.weight_decay)}
         self.foot_weight = run.opts.foot_weight
-        self.norm = tuple(torch.from_numpy(np.asarray(ds.stats[k], np.float32)).to(run.dist.device)
-                          for k in ("motion_mean", "motion_std"))
+        self.norm = motion_norm(run)
         self.counts = torch.zeros(cfg.codebook_size, device=run.dist.device)
         self.restarted = 0
 
