@@ -106,6 +106,18 @@ def test_changing_a_later_token_never_changes_an_earlier_logit():
             assert not torch.allclose(out[:, j + 1], base[:, j + 1], atol=1e-4)
 
 
+def test_history_is_what_the_logits_see_and_defaults_to_the_targets():
+    torch.manual_seed(0)
+    utt = tiny_utt().eval()
+    glob, seq, mask = condition()
+    tokens = torch.randint(0, K, (2, 10))
+    other = (tokens + 1) % K
+    assert torch.equal(utt(glob, seq, mask, tokens, history=tokens), utt(glob, seq, mask, tokens))
+    assert torch.allclose(utt(glob, seq, mask, tokens, history=other), utt(glob, seq, mask, other), atol=1e-6)
+    with pytest.raises(ValueError, match="history"):
+        utt(glob, seq, mask, tokens, history=other + K)
+
+
 def test_every_condition_position_is_visible_to_the_first_logit():
     torch.manual_seed(0)
     utt = tiny_utt().eval()

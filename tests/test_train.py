@@ -543,6 +543,22 @@ def test_a_share_of_retrieved_text_windows_see_their_own_clip_first():
     assert (extra["retrieved"][0][:, 0] == 7).all() and extra["retrieved"][1].all()
 
 
+def test_corrupted_history_swaps_each_window_at_its_own_rate_and_leaves_the_targets():
+    import torch
+
+    from ude_research.train.tokens import corrupt_tokens
+
+    tokens = torch.arange(400 * 40).reshape(400, 40) % 7 + 500  # codes no swap can draw
+    out = corrupt_tokens(tokens, 0.6, 500, np.random.default_rng(0))
+    assert out.shape == tokens.shape and out.dtype == tokens.dtype and tokens.max() < 507
+    swapped = (out < 500).float()
+    rates = swapped.mean(1)
+    assert abs(float(swapped.mean()) - 0.3) < 0.02 and float(rates.max()) < 0.8
+    assert float(rates.min()) < 0.05 and float(rates.std()) > 0.12  # a rate per window, not one for all
+    assert torch.equal(out[swapped == 0], tokens[swapped == 0])
+    assert torch.equal(corrupt_tokens(tokens, 0.0, 500, np.random.default_rng(0)), tokens)
+
+
 def test_utt_beat_weight_adds_the_beat_loss_on_music_steps(data, config_file, minilm, tmp_path):
     """--beat-weight: music steps log the beat loss and both windows' ratios, text steps
     leave them empty, and the recipe keeps the weight."""
@@ -556,3 +572,25 @@ def test_utt_beat_weight_adds_the_beat_loss_on_music_steps(data, config_file, mi
     assert all(not r["beat"] for r in log if r["ce_text"])
     state = json.loads((out / "train" / "utt" / "state.json").read_text())
     assert state["recipe"]["beat_weight"] == 1.0
+
+
+def test_utt_token_noise_trains_on_a_corrupted_history(data, config_file, minilm, tmp_path, monkeypatch):
+    """--token-noise: the UTT is fed a corrupted history, scored against the real tokens,
+    validation sees the real history, and the recipe keeps the rate."""
+    from ude_core.models.utt import UTT
+
+    fed, real_forward = [], UTT.forward
+
+    def spy(self, glob, seq, seq_mask, tokens, *args, history=None, **kw):
+        fed.append((self.training, history is not None and not torch.equal(history, tokens)))
+        return real_forward(self, glob, seq, seq_mask, tokens, *args, history=history, **kw)
+
+    import torch
+    monkeypatch.setattr(UTT, "forward", spy)
+    out = tmp_path / "m"
+    T.train(opts("vq", data, out, config=str(config_file), steps=1))
+    T.train(opts("utt", data, out, steps=4, adv=False, audio_ratio=0.5, token_noise=0.9, text_encoder=minilm))
+    assert any(corrupted for training, corrupted in fed if training)
+    assert fed and not any(corrupted for training, corrupted in fed if not training)
+    state = json.loads((out / "train" / "utt" / "state.json").read_text())
+    assert state["recipe"]["token_noise"] == 0.9 and state["recipe"]["self_retrieval"] == 0.0

@@ -288,16 +288,19 @@ class UTT(nn.Module):
 
     # teacher forcing ---------------------------------------------------------------------
     def forward(self, glob, seq, seq_mask, tokens, z=None, slots=None, retrieved=None, prompt=None,
-                prompt_weight=1.0):
+                prompt_weight=1.0, history=None):
         """Logits (B, N, K): logit i predicts token i from the start token and tokens < i.
         z=None draws noise in training mode and uses z = 0 in eval mode; slots: audio_slots
-        of a music condition (None for text); retrieved, prompt: as `condition`."""
+        of a music condition (None for text); retrieved, prompt: as `condition`; history:
+        the tokens fed in place of `tokens` (training corrupts them), None: `tokens`."""
         self._check_tokens(tokens)
+        history = tokens if history is None else history
+        self._check_tokens(history, "history")
         if tokens.shape[1] == 0:
             raise ValueError("teacher forcing needs at least one target token")
         cond, cond_mask = self.condition(glob, seq, seq_mask, self._default_z(glob, z), retrieved, prompt,
                                          prompt_weight)
-        ids = torch.cat([self._start(tokens.shape[0], tokens.device), tokens[:, :-1]], dim=1)
+        ids = torch.cat([self._start(history.shape[0], history.device), history[:, :-1]], dim=1)
         h, _ = self._hidden(cond, cond_mask, ids, slots)
         return self.head(h)
 

@@ -58,13 +58,15 @@ class TrainOptions:
     foot_weight: float = 0.0         # vq, dmd: the feet's contact and velocity terms (foot_loss.py)
     beat_weight: float = 0.0         # utt: music steps' beat loss (beat_loss.py)
     self_retrieval: float = 0.0      # utt: share of retrieved text windows shown their own clip first
+    token_noise: float = 0.0         # utt: most of a window's history replaced by random codes
 
 
 # The options that shape what a run learns; state.json keeps them so that a bundle can say how
 # it was made and a resume with other ones is pointed out (device, paths, logging are left out).
 RECIPE = ("steps", "batch", "lr", "warmup", "schedule", "window", "seed", "adv", "adv_start",
           "audio_ratio", "audio_batch", "token_stride", "restart_every", "grad_clip",
-          "weight_decay", "init", "balance", "decoder_only", "foot_weight", "beat_weight", "self_retrieval")
+          "weight_decay", "init", "balance", "decoder_only", "foot_weight", "beat_weight", "self_retrieval",
+          "token_noise")
 
 
 def recipe(opts: TrainOptions) -> dict:

@@ -119,6 +119,19 @@ def token_batch(run, tok: Tokens, rows: list[int]):
     return torch.from_numpy(ids).to(dev), torch.from_numpy(mask).to(dev), spans
 
 
+def corrupt_tokens(tokens, max_rate: float, codebook_size: int, rng):
+    """The history fed to the UTT in training (T2M-GPT's corruption): each window's tokens
+    replaced by random codes at a rate drawn from [0, max_rate]. Teacher forcing otherwise
+    lets the next token follow from the clip's own past, which at generation is the model's
+    own and often wrong; a corrupted past makes it lean on the condition."""
+    import torch
+
+    rate = rng.random((tokens.shape[0], 1)) * max_rate
+    swap = torch.from_numpy(rng.random(tuple(tokens.shape)) < rate).to(tokens.device)
+    codes = torch.from_numpy(rng.integers(0, codebook_size, tuple(tokens.shape))).to(tokens)
+    return torch.where(swap, codes, tokens)
+
+
 class TokenData:
     """The cached token windows of the train and val clips, grouped for sampling."""
 

@@ -230,6 +230,9 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--self-retrieval", type=float, default=0.0, metavar="SHARE",
                    help="utt with retrieval: share of the retrieved text windows whose first slot holds "
                         "their own clip (default 0)")
+    p.add_argument("--token-noise", type=float, default=0.0, metavar="RATE",
+                   help="utt: each window's history tokens replaced by random codes at a rate drawn "
+                        "from [0, RATE] (default 0: off)")
     p.add_argument("--grad-clip", type=float, default=1.0)
     p.add_argument("--weight-decay", type=float, default=0.01)
     p.add_argument("--text-weights", help="CLIP ViT-B/32 weights, for a config with the CLIP text encoder")

@@ -19,7 +19,8 @@ With the UTT's additions switched on in the config:
   ask for a walk to the beat. Prompted windows get retrieval by their prompt.
 - `beat_features`: each music slot hears the beat phase of its clip's music.
 
-With `--beat-weight`, music steps also learn to slow on the beats (beat_loss.py).
+With `--beat-weight`, music steps also learn to slow on the beats (beat_loss.py). With
+`--token-noise`, the history the UTT is fed is partly random codes (tokens.corrupt_tokens).
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ from ude_core.errors import UDEError
 from ude_research.data.dataset import stratum_weights
 from ude_research.train.foot_loss import motion_norm
 from ude_research.train.run import make_optimizer, optimizer_step
-from ude_research.train.tokens import TokenData, pick_rows, token_batch
+from ude_research.train.tokens import TokenData, corrupt_tokens, pick_rows, token_batch
 
 
 RETRIEVAL_DROP = 0.1  # share of windows trained without retrieved clips
@@ -94,14 +95,15 @@ def generator_module(mate, utt, per_token: int):
             super().__init__()
             self.mate, self.utt = mate, utt
 
-        def forward(self, features, mask, modality, tokens, retrieved=None, prompt=None, beats=None):
+        def forward(self, features, mask, modality, tokens, retrieved=None, prompt=None, beats=None, history=None):
             """prompt: (text features, mask, row weights (B, 1)) of music windows' prompts."""
             glob, seq, seq_mask = self.mate(features, mask, modality)
             slots = audio_slots(seq, per_token, beats) if modality == "audio" else None
             kw = {}
             if prompt is not None:
                 kw = dict(prompt=self.mate(prompt[0], prompt[1], "text")[0], prompt_weight=prompt[2])
-            return glob, self.utt(glob, seq, seq_mask, tokens, slots=slots, retrieved=retrieved, **kw)
+            return glob, self.utt(glob, seq, seq_mask, tokens, slots=slots, retrieved=retrieved, history=history,
+                                  **kw)
 
     return Generator()
 
@@ -334,6 +336,8 @@ class UTTStage:
         rows = pick_rows(self.tok, self.pools["train", modality], size, run.rng, self.p["train", modality])
         tokens, tmask, spans = token_batch(run, self.tok, rows)
         feats, fmask, extra = self.condition(modality, rows, spans, run.rng)
+        if run.opts.token_noise > 0:
+            extra["history"] = corrupt_tokens(tokens, run.opts.token_noise, run.cfg.vq.codebook_size, run.rng)
         glob, logits = self.gen(feats, fmask, modality, tokens, **extra)
         ce = F.cross_entropy(logits[tmask], tokens[tmask])
         acc = (logits.argmax(-1) == tokens)[tmask].float().mean()
