@@ -176,6 +176,8 @@ def test_regenerate_a_segment_from_the_command_line(model, song, tmp_path, capsy
     np.testing.assert_array_equal(new.poses[:b], old.poses[:b])
     assert not np.array_equal(new.poses[b:], old.poses[b:])
     assert new.provenance["segments"][1]["seed"] == 9 and new.provenance["regenerated"] == 1
+    code, _, err = run(capsys, "generate", "--model", model, "--from", tmp_path / "c.npz", "--regenerate", 3)
+    assert code == 2 and "no segment 3 to regenerate: the chain has segments 1 to 2" in err and err.count("\n") == 1
     # the same from a job file, from the regenerated take: its first segment again
     (tmp_path / "again.toml").write_text('from = "c2.npz"\nregenerate = 1\nseed = 4\nout = "c3.npz"\n')
     code, _, err = run(capsys, "generate", "--model", model, "--job", tmp_path / "again.toml")

@@ -280,7 +280,10 @@ def _regenerate(pipe, job, progress):
     made_by, this = previous.provenance.get("model", {}).get("version"), pipe.model_info["version"]
     if made_by != this:
         raise UDEError(f"{r.previous} was made by model {made_by}, not by this one ({this}): give its --model")
-    return pipe.regenerate(previous.tokens, list(job.segments) or segments, r.index, options, seed=r.seed,
+    chain = list(job.segments) or segments
+    if r.index >= len(chain):  # the engine counts from 0; what the user typed counts from 1
+        raise UDEError(f"no segment {r.index + 1} to regenerate: the chain has segments 1 to {len(chain)}")
+    return pipe.regenerate(previous.tokens, chain, r.index, options, seed=r.seed,
                            progress=progress, previous_segments=segments, take=take, previous_motion=previous)
 
 
