@@ -577,6 +577,8 @@ def test_utt_beat_weight_adds_the_beat_loss_on_music_steps(data, config_file, mi
 def test_utt_token_noise_trains_on_a_corrupted_history(data, config_file, minilm, tmp_path, monkeypatch):
     """--token-noise: the UTT is fed a corrupted history, scored against the real tokens,
     validation sees the real history, and the recipe keeps the rate."""
+    import torch
+
     from ude_core.models.utt import UTT
 
     fed, real_forward = [], UTT.forward
@@ -585,7 +587,6 @@ def test_utt_token_noise_trains_on_a_corrupted_history(data, config_file, minilm
         fed.append((self.training, history is not None and not torch.equal(history, tokens)))
         return real_forward(self, glob, seq, seq_mask, tokens, *args, history=history, **kw)
 
-    import torch
     monkeypatch.setattr(UTT, "forward", spy)
     out = tmp_path / "m"
     T.train(opts("vq", data, out, config=str(config_file), steps=1))
@@ -594,3 +595,9 @@ def test_utt_token_noise_trains_on_a_corrupted_history(data, config_file, minilm
     assert fed and not any(corrupted for training, corrupted in fed if not training)
     state = json.loads((out / "train" / "utt" / "state.json").read_text())
     assert state["recipe"]["token_noise"] == 0.9 and state["recipe"]["self_retrieval"] == 0.0
+
+
+@pytest.mark.parametrize("name, value", [("token_noise", 1.5), ("self_retrieval", -0.1), ("audio_ratio", 2.0)])
+def test_shares_outside_0_to_1_are_refused_before_anything_loads(name, value, tmp_path):
+    with pytest.raises(UDEError, match=f"--{name.replace('_', '-')} is a share from 0 to 1, got {value}"):
+        T.train(opts("utt", tmp_path / "no-data", tmp_path / "m", **{name: value}))

@@ -58,7 +58,7 @@ class TrainOptions:
     foot_weight: float = 0.0         # vq, dmd: the feet's contact and velocity terms (foot_loss.py)
     beat_weight: float = 0.0         # utt: music steps' beat loss (beat_loss.py)
     self_retrieval: float = 0.0      # utt: share of retrieved text windows shown their own clip first
-    token_noise: float = 0.0         # utt: most of a window's history replaced by random codes
+    token_noise: float = 0.0         # utt: a window's history swapped for random codes, at rates up to this
 
 
 # The options that shape what a run learns; state.json keeps them so that a bundle can say how

@@ -76,6 +76,9 @@ def train(opts: TrainOptions) -> dict:
     for name in ("steps", "batch", "log_every"):
         if getattr(opts, name) < 1:
             raise UDEError(f"--{name.replace('_', '-')} must be at least 1")
+    for name in ("audio_ratio", "self_retrieval", "token_noise"):
+        if not 0 <= getattr(opts, name) <= 1:
+            raise UDEError(f"--{name.replace('_', '-')} is a share from 0 to 1, got {getattr(opts, name)}")
     if opts.schedule not in ("cosine", "step", "constant"):
         raise UDEError(f"--schedule must be cosine, step or constant, got {opts.schedule!r}")
     if opts.threads:

@@ -127,7 +127,7 @@ class UTTStage:
             self.pools[s, "text"] = [i for i in self.pools[s, "text"]
                                      if (not ds.clips[i].has_audio or is_dance(ds.clips[i]))
                                      and ds.clips[i].length // cfg.downsample >= TEXT_MIN_TOKENS]
-        ratio = min(max(run.opts.audio_ratio, 0.0), 1.0)
+        ratio = run.opts.audio_ratio  # from 0 to 1 (train.py checks)
         for s in ("train", "val"):  # --audio-ratio 0 or 1 trains (and validates) one modality only
             if ratio == 0.0:
                 self.pools[s, "audio"] = []
