@@ -36,6 +36,7 @@ from ude_core.errors import UDEError, atomic_output
 from ude_core.motion.motion import swap_left_right
 from ude_research.data.card import data_card
 from ude_research.data.convert import TARGET_FPS, convert_worker, one_line, smpl_leg_length
+from ude_research.data.dataset import is_dance
 from ude_research.data.describe import add_texts_parser, clip_rng, describe_clip, mirrored_texts
 from ude_research.data.sources import BANDAI_LICENCE, CMU_LICENCE, SourceClip, list_clips, locate_sources
 from ude_research.data.splits import FRACTIONS, assign_splits, read_existing_splits, stratum
@@ -244,7 +245,7 @@ def _build(cfg, out, specs, notes, t_start, log):
             for key, v in (("before", pair.bas_before), ("uniform", pair.bas_uniform),
                            ("after", pair.bas_after), ("tracked", pair.bas_after_tracked)):
                 stats[key].append(v)
-            by_kind["dance" if _clip_is_dance(base) else "rhythmic"].append(
+            by_kind["dance" if is_dance(base) else "rhythmic"].append(
                 (pair.bas_before, pair.bas_uniform, pair.bas_after))
             warp_kinds[pair.info["warp"]] = warp_kinds.get(pair.info["warp"], 0) + 1
             if (k + 1) % 50 == 0:
@@ -274,11 +275,6 @@ def _build(cfg, out, specs, notes, t_start, log):
         tmp.write_text(data_card(report))
     log(_summary(report))
     return report
-
-
-def _clip_is_dance(clip) -> bool:
-    content = clip.tags.get("content", "")
-    return content.startswith("dance") or clip.tags.get("stratum") == "cmu:dance"
 
 
 def _mean(xs):

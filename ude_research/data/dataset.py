@@ -167,6 +167,11 @@ def draw_clips(n: int, batch: int, rng: np.random.Generator, p: np.ndarray | Non
     return rng.integers(0, n, batch) if p is None else rng.choice(n, batch, p=p)
 
 
+def is_dance(clip: Clip) -> bool:
+    """A dance clip of the data build (Bandai's dance kinds, CMU's dance subject)."""
+    return clip.tags.get("content", "").startswith("dance") or clip.tags.get("stratum") == "cmu:dance"
+
+
 def stratum_weights(clips: list[Clip], balance: float) -> np.ndarray | None:
     """Sampling probabilities that lift rare kinds of motion: each clip weighs
     (clips in its stratum) ** -balance, so 0 keeps clips uniform (None) and 1 gives every

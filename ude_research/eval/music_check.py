@@ -66,6 +66,7 @@ import numpy as np
 
 from ude_core.motion.beats import (BAS_FPS, beat_align_score, motion_beats, natural_tempo,
                                    resample_joints)
+from ude_research.data.dataset import is_dance
 from ude_research.eval.behaviour_check import RATIOS
 from ude_research.eval.prompt_set import L_ANKLE, PELVIS, R_ANKLE, root_speed
 
@@ -328,10 +329,6 @@ def make_reader(evaluator_dir, ds):
 
 # --- real dance --------------------------------------------------------------------------
 
-def is_dance_clip(clip) -> bool:
-    return clip.tags.get("content", "").startswith("dance") or clip.tags.get("stratum") == "cmu:dance"
-
-
 def real_dance(ds, seconds: float) -> list[dict]:
     """Records (travel, root speed, ankle paths, body speed) of the real dance clips of the
     test and val splits: originals (no music pairing, no mirror) of at least
@@ -341,7 +338,7 @@ def real_dance(ds, seconds: float) -> list[dict]:
     out = []
     for split in ("test", "val"):
         for c in ds.split(split, audio=False):
-            if not is_dance_clip(c) or c.tags.get("mirrored") or c.length < REAL_MIN_SECONDS * EVAL_FPS:
+            if not is_dance(c) or c.tags.get("mirrored") or c.length < REAL_MIN_SECONDS * EVAL_FPS:
                 continue
             j = dataset_joints(ds, c)[:int(round(seconds * EVAL_FPS))]
             out.append({"clip": c.name, "split": split, "content": c.tags.get("content") or c.tags.get("stratum"),

@@ -28,7 +28,7 @@ from __future__ import annotations
 import numpy as np
 
 from ude_core.errors import UDEError
-from ude_research.data.dataset import stratum_weights
+from ude_research.data.dataset import is_dance, stratum_weights
 from ude_research.train.foot_loss import motion_norm
 from ude_research.train.run import make_optimizer, optimizer_step
 from ude_research.train.tokens import TokenData, corrupt_tokens, pick_rows, token_batch
@@ -42,11 +42,6 @@ BLIND_TEXT = "a person"
 RETRIEVAL_MIN_TOKENS = 10
 TEXT_MIN_TOKENS = 8  # text windows take clips of at least 1.6 s (see UTTStage.__init__)
 DANCE_PROMPT = 0.5  # share of dance music windows that carry their clip's text as prompt
-
-
-def is_dance(clip) -> bool:
-    content = clip.tags.get("content", "")
-    return content.startswith("dance") or clip.tags.get("stratum") == "cmu:dance"
 
 
 class TextCache:
