@@ -107,7 +107,7 @@ def tiny_config():
                     dec_ff=64, restart_pool=64),
         mate=MATEConfig(width=32, heads=2, ff=64, layers=1, max_len=256),
         utt=UTTConfig(width=32, heads=2, layers=1, block_size=32, max_cond_len=256, noise_dim=8,
-                      disc_width=32, disc_heads=2, disc_layers=1),
+                      disc_width=32, disc_heads=2, disc_layers=1, audio_prompt=True),
         dmd=DMDConfig(width=32, heads=2, ff=64, enc_layers=1, dec_layers=1, num_steps=50, sample_steps=5))
 
 
@@ -196,8 +196,14 @@ def test_eval_end_to_end(data, model, trained_evaluator, minilm, tmp_path):
     for key in MUSIC_KEYS:
         assert mdl["music"][key] is not None and np.isfinite(mdl["music"][key])
     assert mdl["text"]["fid_k"] > gt["text"]["fid_k"] and mdl["text"]["ape"] > 0
+    # the music clips that are no dance again, with their text as the prompt
+    mp = result["music_prompted"]
+    assert mp["clips"] == 3 and set(mp["model"]) == set(MUSIC_KEYS) and mp["ground_truth"]["fid_k"] < 1e-6
+    assert all(np.isfinite(mp["model"][k]) for k in ("bas", "fid_k", "div_k")) and mp["model"]["fid_k"] > 0
+    assert mp["ground_truth"]["bas"] == gt["music"]["bas"]
     table = markdown_table(result)
     assert "| Ground truth |" in table and "| Real motion, wrong music |" in table and "BAS" in table
+    assert "**Music with a prompt** (the 3 walks and runs" in table
 
 
 def test_eval_cli_trains_the_evaluator_on_demand(data, model, minilm, tmp_path, monkeypatch, capsys):

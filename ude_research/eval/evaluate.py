@@ -18,7 +18,9 @@ FID_k/FID_m against the ground-truth text clips, Div_k/Div_m and APE/AVE. Music 
 the Beat Align Score, FID/Div against the ground-truth music clips and APE/AVE. Both get
 the foot figures (skate, skate_share, penetration, float) for the model and the ground
 truth; `--no-cleanup` evaluates the model without its foot clean-up, `--no-beat-sync` its
-music without the beat sync. See
+music without the beat sync. Music alone is meant to make dance, so the music clips of walks
+and runs are also generated with their clip's first text as the prompt ("music_prompted",
+the model and those clips' ground truth). See
 `ude_research.eval.metrics` for the definitions and the JSON's "protocol" block for the rates used.
 
 The evaluator (`ude_research.eval.retrieval_model`) is read from --evaluator, by default `evaluator/`
@@ -160,7 +162,7 @@ def _load_evaluator(opts: EvalOptions, ds, model_dir: Path, text_encoder, notes:
 def evaluate(opts: EvalOptions, text_encoder=None) -> dict:
     """Run the protocol (module docstring) and return the JSON document as a dict."""
     from ude_core.models.bundle import load_bundle
-    from ude_research.data.dataset import MotionDataset, SPLITS
+    from ude_research.data.dataset import MotionDataset, SPLITS, is_dance
     from ude_research.eval.retrieval_model import dataset_motion
     from ude_core.inference.pipeline import default_model_dir
     from ude_core.conditions.text import MINILM_ID, load_text_encoder
@@ -210,6 +212,12 @@ def evaluate(opts: EvalOptions, text_encoder=None) -> dict:
     feet["ground_truth"] = {"text": [_real_feet(m) for m in real_text_motions],
                             "music": [_real_feet(m) for m in real_music_motions]}
 
+    prompted = [i for i, c in enumerate(music) if c.texts and not is_dance(c)]
+    if prompted and not bundle.config.utt.audio_prompt:
+        notes.append("the model takes no prompt on music (utt.audio_prompt off): music_prompted is empty")
+        prompted = []
+    gen_prompted = _generate_prompted(pipe, ds, [music[i] for i in prompted], opts)
+
     # nearest neighbour by text ---------------------------------------------------------
     nn_text, nn_music_idx, nn_music = _nearest_neighbours(ds, text, music, text_encoder, notes)
 
@@ -247,6 +255,13 @@ def evaluate(opts: EvalOptions, text_encoder=None) -> dict:
                     steps = np.sum([r[f"skating_{when}"] for r in rows], axis=0)
                     results[name][modality][f"skating_ratio_{when}"] = float(steps[0] / max(steps[1], 1))
 
+    gt_prompted = [gt_music[i] for i in prompted]
+    real_prompted = _kinetic_geometric(gt_prompted) if prompted else None
+    music_prompted = {"clips": len(prompted)} | {
+        name: _section(MUSIC_KEYS, motions if prompted else None, gt_prompted, real_prompted,
+                       beats=[beats[i] for i in prompted])
+        for name, motions in (("model", gen_prompted), ("ground_truth", gt_prompted))}
+
     return {
         "format": FORMAT, "format_version": FORMAT_VERSION,
         "model": model_dir.name, "data": ds.root.name, "split": opts.split,  # names: the file ships with the model
@@ -273,6 +288,9 @@ def evaluate(opts: EvalOptions, text_encoder=None) -> dict:
                       "(m/s) error, *_root: pelvis only; avar: TEMOS average variance error (m^2)",
             "generation": "one sample per clip, seed = options.seed + clip index, text clips from "
                           "their first text with the clip's length, music clips from their music",
+            "music_prompted": "the music clips of walks and runs (not dance) again, each with its "
+                              "clip's first text as the music segment's prompt, as the utt stage "
+                              "trains them; FID against those clips' real motion",
             "skating_ratio": "GMD / OmniControl foot-skating ratio (metrics.skating_ratio): among the "
                              f"1/{metrics.SKATING_RATE:g} s steps in which an ankle or toe joint stays within "
                              f"{100 * metrics.SKATING_HEIGHT:g} cm of the floor (y = 0), the share moving more than "
@@ -288,6 +306,7 @@ def evaluate(opts: EvalOptions, text_encoder=None) -> dict:
         },
         "evaluator": ev_info,
         "results": results,
+        "music_prompted": music_prompted,
         "notes": notes,
         "seconds": round(time.monotonic() - began, 1),
     }
@@ -327,6 +346,23 @@ def _generate(pipe, ds, text, music, opts: EvalOptions) -> tuple[list, list]:
         gen_music.append(_motion_joints(m))
         feet["music"].append(row)
     return gen_text, gen_music, {"model": feet}
+
+
+def _generate_prompted(pipe, ds, music, opts: EvalOptions) -> list:
+    """Music clips generated with their first text as the prompt (the same seeds as without):
+    music alone should make dance, so walks and runs to a song are judged as asked for."""
+    from ude_core.inference.job import Segment
+
+    out = []
+    for i, c in enumerate(music):
+        _say(f"model: music clip with its text {i + 1}/{len(music)}")
+        key = MUSIC_PREFIX + c.name
+        pipe.music[key] = ds.clip_audio(c)
+        (m,) = pipe.generate([Segment("audio", path=key, prompt=c.texts[0])],
+                             Options(seed=opts.seed + 100003 + i, **_sampling(opts)))
+        del pipe.music[key]
+        out.append(_motion_joints(m))
+    return out
 
 
 def _feet(raw, cleanup: bool) -> tuple:
@@ -486,6 +522,15 @@ def markdown_table(result: dict) -> str:
                   f"{_fmt(sec.get('skating_ratio_clean'), 'err')} | {100 * sec['skate']:.2f} | "
                   f"{100 * sec['skate_share']:.1f} | {1000 * sec['penetration']:.2f} | {1000 * sec['float']:.2f} |"
                   for label, sec in feet]
+        lines.append("")
+    mp = result.get("music_prompted") or {}
+    if mp.get("clips"):
+        cols = [c for c in cols_music if c[1] in ("bas",) + DIST_KEYS]
+        lines += [f"**Music with a prompt** (the {mp['clips']} walks and runs among the music clips, each with its "
+                  "clip's text as the prompt)", "",
+                  "| Method | " + " | ".join(c[0] for c in cols) + " |", "|---|" + "---:|" * len(cols)]
+        lines += [f"| {_LABELS[m]} | " + " | ".join(_fmt(mp[m][k], f) for _, k, f in cols) + " |"
+                  for m in ("model", "ground_truth")]
         lines.append("")
     lines.append("APE/AVE in metres and m/s; FID and diversity on kinetic (k) and geometric (m) "
                  "features at 20 fps; BAS at 60 fps (sigma 3 frames).")
