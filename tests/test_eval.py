@@ -169,7 +169,17 @@ def check_schema(result):
         assert set(result["results"][method]["music"]) == set(MUSIC_KEYS)
 
 
-def test_eval_end_to_end(data, model, trained_evaluator, minilm, tmp_path):
+def test_eval_end_to_end(data, model, trained_evaluator, minilm, tmp_path, monkeypatch):
+    from ude_research.eval import evaluate as E
+
+    music_calls, real_generate = [], E._DatasetMusicPipeline.generate
+
+    def spy(self, segments, options=None, **kw):
+        if segments[0].kind == "audio":
+            music_calls.append((segments[0].path, segments[0].prompt, options.seed))
+        return real_generate(self, segments, options, **kw)
+
+    monkeypatch.setattr(E._DatasetMusicPipeline, "generate", spy)
     opts = EvalOptions(data=str(data.root), model=str(model), evaluator=str(trained_evaluator), seed=3)
     result = evaluate(opts, text_encoder=minilm)
     json.dumps(result, allow_nan=False)
@@ -198,6 +208,9 @@ def test_eval_end_to_end(data, model, trained_evaluator, minilm, tmp_path):
     assert mdl["text"]["fid_k"] > gt["text"]["fid_k"] and mdl["text"]["ape"] > 0
     # the music clips that are no dance again, with their text as the prompt
     mp = result["music_prompted"]
+    plain, prompted = music_calls[:3], music_calls[3:]  # each clip again, with its text, at its own seed
+    assert [p for _, p, _ in plain] == [""] * 3 and [p for _, p, _ in prompted] == ["a person dances"] * 3
+    assert [(c, s) for c, _, s in prompted] == [(c, s) for c, _, s in plain] and len({s for *_, s in plain}) == 3
     assert mp["clips"] == 3 and set(mp["model"]) == set(MUSIC_KEYS) and mp["ground_truth"]["fid_k"] < 1e-6
     assert all(np.isfinite(mp["model"][k]) for k in ("bas", "fid_k", "div_k")) and mp["model"]["fid_k"] > 0
     assert mp["ground_truth"]["bas"] == gt["music"]["bas"]
@@ -244,3 +257,27 @@ def test_beats_of_the_synthetic_music_follow_the_dance(data):
     clip = data.split("test", audio=True)[0]
     j = metrics.canonical_joints(dataset_joints(data, clip))
     assert music_beat_align_score(j, 20, music_beats(data.clip_audio(clip))) > 0.9
+
+
+def test_prompted_music_keeps_each_clips_own_seed():
+    """A clip generated again with its text uses the seed it had without, wherever it
+    stands among the music clips (dance clips before it are not generated again)."""
+    from types import SimpleNamespace
+
+    from ude_core.motion.motion import Motion
+    from ude_research.eval import evaluate as E
+
+    calls = []
+
+    def generate(segments, options):
+        assert segments[0].path in pipe.music  # the clip's music is there while it is generated
+        calls.append((segments[0].path, segments[0].prompt, options.seed))
+        return [Motion(20.0, np.zeros((8, 3)), np.zeros((8, 24, 3)))]
+
+    pipe = SimpleNamespace(music={}, generate=generate)
+    ds = SimpleNamespace(clip_audio=lambda c: np.zeros((4, 438), np.float32))
+    music = [SimpleNamespace(name=f"m{i}", texts=[f"text {i}"]) for i in range(4)]
+    out = E._generate_prompted(pipe, ds, music, [1, 3], EvalOptions(data="x", seed=5))
+    assert len(out) == 2 and not pipe.music
+    assert calls == [(E.MUSIC_PREFIX + "m1", "text 1", 5 + 100003 + 1),
+                     (E.MUSIC_PREFIX + "m3", "text 3", 5 + 100003 + 3)]

@@ -216,7 +216,7 @@ def evaluate(opts: EvalOptions, text_encoder=None) -> dict:
     if prompted and not bundle.config.utt.audio_prompt:
         notes.append("the model takes no prompt on music (utt.audio_prompt off): music_prompted is empty")
         prompted = []
-    gen_prompted = _generate_prompted(pipe, ds, [music[i] for i in prompted], opts)
+    gen_prompted = _generate_prompted(pipe, ds, music, prompted, opts)
 
     # nearest neighbour by text ---------------------------------------------------------
     nn_text, nn_music_idx, nn_music = _nearest_neighbours(ds, text, music, text_encoder, notes)
@@ -338,30 +338,38 @@ def _generate(pipe, ds, text, music, opts: EvalOptions) -> tuple[list, list]:
         feet["text"].append(row)
     for i, c in enumerate(music):
         _say(f"model: music clip {i + 1}/{len(music)}")
-        key = MUSIC_PREFIX + c.name
-        pipe.music[key] = ds.clip_audio(c)
-        (m,) = pipe.generate([Segment("audio", path=key)], Options(seed=opts.seed + 100003 + i, **options))
-        del pipe.music[key]
-        m, row = _feet(m, opts.cleanup)
+        m, row = _feet(_music_motion(pipe, ds, c, Options(seed=_music_seed(opts, i), **options)), opts.cleanup)
         gen_music.append(_motion_joints(m))
         feet["music"].append(row)
     return gen_text, gen_music, {"model": feet}
 
 
-def _generate_prompted(pipe, ds, music, opts: EvalOptions) -> list:
-    """Music clips generated with their first text as the prompt (the same seeds as without):
-    music alone should make dance, so walks and runs to a song are judged as asked for."""
+def _music_seed(opts: EvalOptions, index: int) -> int:
+    return opts.seed + 100003 + index
+
+
+def _music_motion(pipe, ds, clip, options: Options, prompt: str = ""):
+    """The model's motion for a dataset clip's music (and a prompt on it)."""
     from ude_core.inference.job import Segment
 
-    out = []
-    for i, c in enumerate(music):
-        _say(f"model: music clip with its text {i + 1}/{len(music)}")
-        key = MUSIC_PREFIX + c.name
-        pipe.music[key] = ds.clip_audio(c)
-        (m,) = pipe.generate([Segment("audio", path=key, prompt=c.texts[0])],
-                             Options(seed=opts.seed + 100003 + i, **_sampling(opts)))
+    key = MUSIC_PREFIX + clip.name
+    pipe.music[key] = ds.clip_audio(clip)
+    try:
+        (m,) = pipe.generate([Segment("audio", path=key, prompt=prompt)], options)
+    finally:
         del pipe.music[key]
-        out.append(_motion_joints(m))
+    return m
+
+
+def _generate_prompted(pipe, ds, music, indices: list[int], opts: EvalOptions) -> list:
+    """music[i] for i in indices generated with its first text as the prompt, at the seed it
+    has without: music alone should make dance, so walks and runs to a song are judged as
+    asked for."""
+    out = []
+    for n, i in enumerate(indices):
+        _say(f"model: music clip with its text {n + 1}/{len(indices)}")
+        options = Options(seed=_music_seed(opts, i), **_sampling(opts))
+        out.append(_motion_joints(_music_motion(pipe, ds, music[i], options, prompt=music[i].texts[0])))
     return out
 
 
