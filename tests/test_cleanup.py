@@ -38,6 +38,22 @@ def test_locked_feet_hold_within_a_millimetre(fps):
     assert span_spread(clean, clean.contacts) < 1e-3
 
 
+def test_a_body_gliding_for_seconds_keeps_its_travel():
+    # a generated walk-back that slides the whole body back over dragging feet: the feet are
+    # planted anew as they drag (ContactConfig.max_drift) rather than holding the body in place
+    fps = 20.0
+    t = np.arange(200) / fps
+    trans = np.zeros((len(t), 3))
+    trans[:, 2] = -0.2 * t
+    raw = Motion(fps, trans, np.zeros((len(t), 24, 3)))
+    clean = clean_motion(raw)
+    travel = lambda m: float(np.linalg.norm(m.trans[-1, [0, 2]] - m.trans[0, [0, 2]]))  # noqa: E731
+    assert travel(raw) == pytest.approx(1.99, abs=0.01)
+    assert travel(clean) > 0.8 * travel(raw)
+    assert len(spans(clean.contacts[:, 0])) >= 4
+    assert span_spread(clean, clean.contacts) < 1e-3  # and each plant holds
+
+
 def test_two_bone_ik_keeps_bone_lengths_and_reaches():
     rng = np.random.default_rng(1)
     n = 500

@@ -97,6 +97,24 @@ def test_hysteresis_keeps_a_hovering_foot_from_flickering():
     assert c[:, [0, 2, 3]].all()  # the still, grounded joints are planted throughout
 
 
+def test_a_foot_dragged_far_is_planted_anew():
+    # a generated walk-back can drag a foot for seconds: past ContactConfig.max_drift from
+    # where it was planted it is no contact, and it plants again after a step's swing
+    fps, cfg = 20.0, ContactConfig()
+    t = np.arange(200) / fps
+    j = np.zeros((len(t), 24, 3))
+    j[:, [7, 8], 1] = 0.06
+    j[:, 7, 2] = -0.2 * t  # the left heel dragged back 2 m in 10 s; the right foot stands
+    c = detect_contacts(j, fps)
+    runs = spans(c[:, 0])
+    assert len(runs) >= 4
+    for s, e in runs:
+        assert np.ptp(j[s:e, 7, 2]) <= cfg.max_drift
+    for (_, e0), (s1, _) in zip(runs[:-1], runs[1:]):
+        assert s1 - e0 == round(cfg.replant * fps)
+    assert c[:, [1, 2, 3]].all()  # the joints that stay put are one contact throughout
+
+
 def test_floor_is_found_under_a_floating_clip():
     m, _ = walk_motion(20.0)
     j = m.joints()

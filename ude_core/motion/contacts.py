@@ -7,7 +7,8 @@ a decoded foot often glides while it bears the weight of a travelling body; a jo
 touching the floor counts unless it is plainly the swinging foot; a heel's contact ends as
 it lifts. Two thresholds each for height and speed (hysteresis) keep the state from
 flickering when a foot hovers at the limit, and spans or gaps shorter than a tenth of a
-second are dropped, so the result reads like an animator's contact keys. Speeds are per
+second are dropped, so the result reads like an animator's contact keys. A foot that drags
+far from where it was planted is planted anew (ContactConfig.max_drift). Speeds are per
 second and durations in seconds, so any frame rate gives the same spans.
 
 The floor is y = 0. Heights are measured from each joint's own resting height: the ankle
@@ -47,6 +48,13 @@ class ContactConfig:
     lift_off: float = 0.02  # metres: a heel's contact ends when it rises this far above its lowest point in it
     min_span: float = 0.1  # seconds: shorter contacts are noise
     min_gap: float = 0.1  # seconds: shorter lifts are noise
+    # A planted joint stays put: in every clip of the data build (6348, mirrors included) no
+    # contact's joint moved more than 0.28 m over the floor from where it was planted. A
+    # generated foot dragged for seconds is no contact past this; it may plant again after
+    # `replant` seconds, a step's swing, so that the clean-up re-plants it instead of
+    # holding the whole body back over one place.
+    max_drift: float = 0.5  # metres
+    replant: float = 0.25  # seconds
 
 
 def heel_height(skeleton: Skeleton | None = None) -> float:
@@ -134,8 +142,31 @@ def detect_contacts(joints, fps: float, skeleton: Skeleton | None = None,
         out[t] = state
     min_span = max(1, int(round(cfg.min_span * fps)))
     min_gap = max(1, int(round(cfg.min_gap * fps)))
+    replant = max(1, int(round(cfg.replant * fps)))
     for k in range(4):
         out[:, k] = _tidy(out[:, k], min_span, min_gap)
+        out[:, k] = _split_drifting(out[:, k], pos[:, k, ::2], cfg.max_drift, replant, min_span)
+    return out
+
+
+def _split_drifting(column: np.ndarray, floor_xz: np.ndarray, max_drift: float, replant: int,
+                    min_span: int) -> np.ndarray:
+    """Contact spans cut where the joint has moved more than `max_drift` over the floor
+    (floor_xz (T,2)) from where it was planted; it plants again `replant` frames later.
+    Pieces shorter than `min_span` are dropped."""
+    out = column.copy()
+    for s, e in spans(column):
+        start = t = s
+        while t < e:
+            if np.linalg.norm(floor_xz[t] - floor_xz[start]) <= max_drift:
+                t += 1
+                continue
+            out[t:t + replant] = False
+            if t - start < min_span:
+                out[start:t] = False
+            start = t = t + replant
+        if start < e and e - start < min_span:
+            out[start:e] = False
     return out
 
 
