@@ -161,7 +161,7 @@ def _split_drifting(column: np.ndarray, floor_xz: np.ndarray, max_drift: float, 
             if np.linalg.norm(floor_xz[t] - floor_xz[start]) <= max_drift:
                 t += 1
                 continue
-            out[t:t + replant] = False
+            out[t:min(t + replant, e)] = False  # never into the next span
             if t - start < min_span:
                 out[start:t] = False
             start = t = t + replant
