@@ -48,11 +48,12 @@ class ContactConfig:
     lift_off: float = 0.02  # metres: a heel's contact ends when it rises this far above its lowest point in it
     min_span: float = 0.1  # seconds: shorter contacts are noise
     min_gap: float = 0.1  # seconds: shorter lifts are noise
-    # A planted joint stays put: in every clip of the data build (6348, mirrors included) no
-    # contact's joint moved more than 0.28 m over the floor from where it was planted. A
-    # generated foot dragged for seconds is no contact past this; it may plant again after
-    # `replant` seconds, a step's swing, so that the clean-up re-plants it instead of
-    # holding the whole body back over one place.
+    # A planted joint stays put: in every motion clip of the data build (6348, mirrors
+    # included; the music pairs are time-warped copies of them) no contact's joint moved
+    # more than 0.28 m over the floor from where it was planted. A generated foot dragged
+    # for seconds is no contact past this; it may plant again after `replant` seconds, a
+    # step's swing, so that the clean-up re-plants it instead of holding the whole body back
+    # over one place.
     max_drift: float = 0.5  # metres
     replant: float = 0.25  # seconds
 
@@ -156,17 +157,14 @@ def _split_drifting(column: np.ndarray, floor_xz: np.ndarray, max_drift: float, 
     Pieces shorter than `min_span` are dropped."""
     out = column.copy()
     for s, e in spans(column):
-        start = t = s
-        while t < e:
-            if np.linalg.norm(floor_xz[t] - floor_xz[start]) <= max_drift:
-                t += 1
-                continue
-            out[t:min(t + replant, e)] = False  # never into the next span
-            if t - start < min_span:
-                out[start:t] = False
-            start = t = t + replant
-        if start < e and e - start < min_span:
-            out[start:e] = False
+        start = s
+        while start < e:
+            far = np.flatnonzero(np.linalg.norm(floor_xz[start:e] - floor_xz[start], axis=-1) > max_drift)
+            cut = start + int(far[0]) if len(far) else e
+            if cut - start < min_span:
+                out[start:cut] = False
+            out[cut:min(cut + replant, e)] = False  # never into the next span
+            start = cut + replant
     return out
 
 
