@@ -43,11 +43,25 @@ def add_strip(scene, song, frame_start=100, final_start=None, final_end=None, of
     ed = scene.sequence_editor_create()
     strip = tb.strips(ed).new_sound("song", song, 1, frame_start)
     if final_start is not None:
-        strip.frame_final_start = final_start
+        setattr(strip, sequencer.strip_attr(strip, "frame_final_start"), final_start)
     if final_end is not None:
-        strip.frame_final_end = final_end
+        setattr(strip, sequencer.strip_attr(strip, "frame_final_end"), final_end)
     strip.sound_offset = offset
     return strip
+
+
+def test_strips_are_read_and_made_by_this_blenders_names(fake, song):
+    # 5.1 deprecated the old range names (6.0 removes them): neither reading a strip nor
+    # adding one may touch them where the new names exist.
+    import warnings
+
+    scene = bpy.context.scene
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", DeprecationWarning)
+        strip = sequencer.add_sound_strip(scene, song, 1.0, 4.0, 30.0, name="named")
+        seg, frame = sequencer.strip_segment(scene, "named")
+    assert strip.name == "named"
+    assert (seg.start, seg.end, frame) == (pytest.approx(1.0), pytest.approx(4.0, abs=0.05), 30)
 
 
 @pytest.mark.parametrize("fps,fps_base,final_start,offset", [(24, 1.0, 124, 0.0), (30, 1.001, 110, 0.25),

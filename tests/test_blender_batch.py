@@ -15,7 +15,7 @@ import test_blender_support as tb
 
 bpy = pytest.importorskip("bpy")
 
-from ude_blender import batch, keys
+from ude_blender import batch, keys, sequencer
 from ude_core.io.bvh import read_bvh
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -51,8 +51,10 @@ def test_text_then_audio_to_blend_reopens_with_animation_and_music(fake, song, t
     # 1 s of text + 1.5 s of audio (rounded down to 4 motion frames: 1.4 s) at 25 fps
     assert (frames[0], frames[-1]) == (1, 60) and (scene.frame_start, scene.frame_end) == (1, 60)
     (strip,) = [s for s in tb.strips_all(scene.sequence_editor) if s.type == "SOUND"]
-    assert strip.frame_final_start == 26 and strip.frame_final_end == 26 + 35  # where the audio part is
-    assert (strip.frame_final_start - strip.frame_start) / 25 - strip.sound_offset == pytest.approx(1.5)
+    start, end, content = (getattr(strip, sequencer.strip_attr(strip, k))
+                           for k in ("frame_final_start", "frame_final_end", "frame_start"))
+    assert start == 26 and end == 26 + 35  # where the audio part is
+    assert (start - content) / 25 - strip.sound_offset == pytest.approx(1.5)
     assert os.path.samefile(bpy.path.abspath(strip.sound.filepath), song)
     assert "wave.blend" in capsys.readouterr().out
 
@@ -238,5 +240,6 @@ def test_real_engine_end_to_end_with_a_preview_render(tmp_path, song):
     assert b"avc1" in data  # H.264 video
     if tb.SOUND:
         (strip,) = [s for s in tb.strips_all(scene.sequence_editor) if s.type == "SOUND"]
-        assert (strip.frame_final_start, strip.frame_final_end) == (21, 37)
+        assert tuple(getattr(strip, sequencer.strip_attr(strip, k))
+                     for k in ("frame_final_start", "frame_final_end")) == (21, 37)
         assert b"mp4a" in data  # with the AAC soundtrack

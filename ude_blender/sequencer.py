@@ -26,6 +26,19 @@ def all_strips(scene):
     return list(getattr(ed, "strips_all", None) or getattr(ed, "sequences_all", []))
 
 
+# 5.1 renamed a strip's range (frame_start to content_start, the final start and end to
+# the handles, animation offsets to content trims) and 6.0 drops the old names.
+_RENAMED = {"frame_start": "content_start", "frame_final_start": "left_handle",
+            "frame_final_end": "right_handle", "frame_duration": "content_duration",
+            "animation_offset_start": "content_trim_start", "animation_offset_end": "content_trim_end"}
+
+
+def strip_attr(strip, old: str) -> str:
+    """The name this Blender gives the strip value called `old` before 5.1."""
+    new = _RENAMED[old]
+    return new if hasattr(strip, new) else old
+
+
 def sound_strips(scene):
     return [s for s in all_strips(scene) if s.type == "SOUND"]
 
@@ -56,7 +69,8 @@ def _is_retimed(strip) -> bool:
         return False
     frames = [k.timeline_frame for k in keys]
     # Two keys spanning the untouched length are the identity retiming.
-    return not (len(frames) == 2 and abs((frames[-1] - frames[0]) - strip.frame_duration) < 0.5)
+    length = getattr(strip, strip_attr(strip, "frame_duration"))
+    return not (len(frames) == 2 and abs((frames[-1] - frames[0]) - length) < 0.5)
 
 
 def strip_segment(scene, name: str) -> tuple[Segment, float]:
@@ -69,10 +83,9 @@ def strip_segment(scene, name: str) -> tuple[Segment, float]:
     if _is_retimed(strip):
         raise UDEError(f"sound strip {name!r} is retimed; generation needs it at normal speed")
     path = sound_file(strip)
-    r = timeline.strip_range(name, strip.frame_start, strip.frame_final_start, strip.frame_final_end,
-                             getattr(strip, "animation_offset_start", 0),
-                             getattr(strip, "animation_offset_end", 0), strip.frame_duration,
-                             getattr(strip, "sound_offset", 0.0), fps_of(scene))
+    r = timeline.strip_range(name, *(getattr(strip, strip_attr(strip, k)) for k in (
+        "frame_start", "frame_final_start", "frame_final_end", "animation_offset_start",
+        "animation_offset_end", "frame_duration")), strip.sound_offset, fps_of(scene))
     return Segment("audio", path=path, start=r.start, end=r.end), r.frame
 
 
@@ -91,7 +104,7 @@ def add_sound_strip(scene, path: str, start: float, end: float, frame: float, na
         strips = ed.sequences
     strip = strips.new_sound(name or os.path.basename(path)[:60], os.path.abspath(path), channel,
                              int(values["frame_start"]))
-    strip.frame_final_start = int(values["frame_final_start"])
-    strip.frame_final_end = int(values["frame_final_end"])
+    for key in ("frame_final_start", "frame_final_end"):
+        setattr(strip, strip_attr(strip, key), int(values[key]))
     strip.sound_offset = float(values["sound_offset"])
     return strip

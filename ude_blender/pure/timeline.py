@@ -2,7 +2,9 @@
 
 A sound strip plays file time (f - frame_start + animation_offset_start) / fps - sound_offset
 at scene frame f (fps = render.fps / render.fps_base), between its handles frame_final_start
-and frame_final_end. Checked against Blender's own mixdown (tests/test_blender_audio.py).
+and frame_final_end. These are the names before 5.1 (content_start, content_trim_start,
+left_handle and right_handle since); sequencer.py reads whichever the Blender has. Checked
+against Blender's own mixdown (tests/test_blender_audio.py).
 """
 
 from __future__ import annotations
