@@ -226,16 +226,20 @@ def test_follow_check_summaries():
 def test_real_rows_measure_the_test_clips_of_each_kind(tmp_path):
     from ude_core.motion.features import encode
     from ude_core.motion.motion import Motion
-    from ude_research.data.dataset import Clip, MotionDataset
+    from ude_core.conditions.audio import AUDIO_DIM
+    from ude_research.data.dataset import AUDIO_PER_FRAME, Clip, MotionDataset
     from ude_research.eval.follow_check import real_rows, score
 
     walk = Motion(FPS, _trans(z=1.2 * t), _poses())
     hop = Motion(FPS, _trans(y=_hop()), _poses())
-    feats = [encode(m, "rot6d") for m in (walk, hop, walk)]
+    feats = [encode(m, "rot6d") for m in (walk, hop, walk, walk)]
     clips = [Clip("w", "bandai", "test", ["x"], 0, T, tags={"content": "walk"}),
              Clip("j", "cmu", "test", ["y"], T, T, tags={"description": "Jump up and down"}),
-             Clip("w_train", "bandai", "train", ["x"], 2 * T, T, tags={"content": "walk"})]
-    ds = MotionDataset.save(tmp_path, clips, np.concatenate(feats), None)
+             Clip("w_train", "bandai", "train", ["x"], 2 * T, T, tags={"content": "walk"}),
+             # a music pair keeps its clip's tags but is time-warped: not real motion
+             Clip("w_music0", "bandai", "test", ["x"], 3 * T, T, audio_start=0, tags={"content": "walk"})]
+    audio = np.zeros((T * AUDIO_PER_FRAME, AUDIO_DIM), np.float32)
+    ds = MotionDataset.save(tmp_path, clips, np.concatenate(feats), audio)
     rows = real_rows(ds, ["walk", "jump", "bow"])
     assert sorted((r["kind"], r["prompt"]) for r in rows) == [("jump", "j"), ("walk", "w")]
     score(rows)

@@ -177,7 +177,8 @@ def run_round_trip(pipe, ds, kinds=("walk-back", "walk", "run"), seconds: float 
 def run_paraphrases(pipe, ds, samples: int, seconds: float = 4.0, sampling=None, evaluator=None) -> dict:
     """Share of the motions made from PARAPHRASES that the evaluator reads as the kind asked
     for: each kind's prototype is the mean of its training texts' embeddings, and a motion
-    is the kind whose prototype is nearest. `real_test` is that reading on real clips."""
+    is the kind whose prototype is nearest. `real_test` is that reading on real test clips
+    (not their time-warped music pairs)."""
     from ude_research.eval.retrieval_model import dataset_joints, load_evaluator
 
     ev = load_evaluator(evaluator or Path(__file__).resolve().parents[2] / "assets" / "evaluator")
@@ -196,7 +197,7 @@ def run_paraphrases(pipe, ds, samples: int, seconds: float = 4.0, sampling=None,
         return (emb @ protos.T).argmax(1)
 
     real = [(dataset_joints(ds, c)[:int(seconds * pipe.config.fps)], kinds.index(c.tags["content"]))
-            for c in ds.split("test") if c.tags.get("content") in PARAPHRASES]
+            for c in ds.split("test", audio=False) if c.tags.get("content") in PARAPHRASES]
     out = {"samples_per_prompt": samples,
            "real_test": round(float(np.mean(read([j for j, _ in real]) == [k for _, k in real])), 3)}
     hits = {}

@@ -187,13 +187,15 @@ def add_reads(rows: list[dict], read) -> None:
 
 def real_rows(ds, kinds, seconds: float | None = None) -> list[dict]:
     """Every test clip that does one of `kinds` (prompt_set.real_kind_matches), turned to
-    face +Z, as rows like generate's. Whole clips by default: a real clip's bow or kick can
-    come after its first 4 s (Bandai set 1 clips open with the actor standing), and every
-    measure is a mean, an extreme or a limit scaled by the duration; `seconds` cuts them."""
+    face +Z, as rows like generate's. Music pairs are left out: they keep their clip's tags
+    but are time-warped copies, so their speeds are not real. Whole clips by default: a
+    real clip's bow or kick can come after its first 4 s (Bandai set 1 clips open with the
+    actor standing), and every measure is a mean, an extreme or a limit scaled by the
+    duration; `seconds` cuts them."""
     from ude_research.eval.retrieval_model import EVAL_FPS, dataset_joints
 
     rows = []
-    for c in ds.split("test"):
+    for c in ds.split("test", audio=False):
         for kind in kinds:
             if real_kind_matches(kind, c.tags.get("content"), c.tags.get("description"), c.tags.get("style")):
                 j = dataset_joints(ds, c)
