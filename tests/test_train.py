@@ -597,7 +597,28 @@ def test_utt_token_noise_trains_on_a_corrupted_history(data, config_file, minilm
     assert state["recipe"]["token_noise"] == 0.9 and state["recipe"]["self_retrieval"] == 0.0
 
 
-@pytest.mark.parametrize("name, value", [("token_noise", 1.5), ("self_retrieval", -0.1), ("audio_ratio", 2.0)])
+@pytest.mark.parametrize("text_rate, music_rate", [(0.9, 0.0), (0.0, 0.5)])
+def test_music_token_noise_sets_the_music_windows_rate_alone(data, config_file, minilm, tmp_path, monkeypatch,
+                                                             text_rate, music_rate):
+    from ude_research.train import utt_stage
+
+    calls, real = [], utt_stage.corrupt_tokens  # (windows, rate): text steps have 4 windows, music 2
+    monkeypatch.setattr(utt_stage, "corrupt_tokens",
+                        lambda tokens, rate, *a: calls.append((len(tokens), rate)) or real(tokens, rate, *a))
+    out = tmp_path / "m"
+    T.train(opts("vq", data, out, config=str(config_file), steps=1))
+    T.train(opts("utt", data, out, steps=8, adv=False, audio_ratio=0.5, audio_batch=2, log_every=1,
+                 token_noise=text_rate, music_token_noise=music_rate, text_encoder=minilm, val_every=100))
+    steps = ["audio" if r["ce_audio"] else "text" for r in rows(out / "train" / "utt" / "log.csv")]
+    assert {"text", "audio"} <= set(steps)
+    want = [(4, text_rate)] * steps.count("text") if text_rate else [(2, music_rate)] * steps.count("audio")
+    assert calls == want
+    state = json.loads((out / "train" / "utt" / "state.json").read_text())
+    assert state["recipe"]["music_token_noise"] == music_rate
+
+
+@pytest.mark.parametrize("name, value", [("token_noise", 1.5), ("self_retrieval", -0.1), ("audio_ratio", 2.0),
+                                         ("music_token_noise", -0.5)])
 def test_shares_outside_0_to_1_are_refused_before_anything_loads(name, value, tmp_path):
     with pytest.raises(UDEError, match=f"--{name.replace('_', '-')} is a share from 0 to 1, got {value}"):
         T.train(opts("utt", tmp_path / "no-data", tmp_path / "m", **{name: value}))

@@ -76,8 +76,8 @@ def train(opts: TrainOptions) -> dict:
     for name in ("steps", "batch", "log_every"):
         if getattr(opts, name) < 1:
             raise UDEError(f"--{name.replace('_', '-')} must be at least 1")
-    for name in ("audio_ratio", "self_retrieval", "token_noise"):
-        if not 0 <= getattr(opts, name) <= 1:
+    for name in ("audio_ratio", "self_retrieval", "token_noise", "music_token_noise"):
+        if getattr(opts, name) is not None and not 0 <= getattr(opts, name) <= 1:
             raise UDEError(f"--{name.replace('_', '-')} is a share from 0 to 1, got {getattr(opts, name)}")
     if opts.schedule not in ("cosine", "step", "constant"):
         raise UDEError(f"--schedule must be cosine, step or constant, got {opts.schedule!r}")
@@ -236,6 +236,8 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--token-noise", type=float, default=0.0, metavar="RATE",
                    help="utt: each window's history tokens replaced by random codes at a rate drawn "
                         "from [0, RATE] (default 0: off)")
+    p.add_argument("--music-token-noise", type=float, default=None, metavar="RATE",
+                   help="utt: that rate on the music windows alone (default: --token-noise's)")
     p.add_argument("--grad-clip", type=float, default=1.0)
     p.add_argument("--weight-decay", type=float, default=0.01)
     p.add_argument("--text-weights", help="CLIP ViT-B/32 weights, for a config with the CLIP text encoder")

@@ -20,7 +20,8 @@ With the UTT's additions switched on in the config:
 - `beat_features`: each music slot hears the beat phase of its clip's music.
 
 With `--beat-weight`, music steps also learn to slow on the beats (beat_loss.py). With
-`--token-noise`, the history the UTT is fed is partly random codes (tokens.corrupt_tokens).
+`--token-noise`, the history the UTT is fed is partly random codes (tokens.corrupt_tokens);
+`--music-token-noise` sets that rate for the music windows on their own.
 """
 
 from __future__ import annotations
@@ -331,8 +332,11 @@ class UTTStage:
         rows = pick_rows(self.tok, self.pools["train", modality], size, run.rng, self.p["train", modality])
         tokens, tmask, spans = token_batch(run, self.tok, rows)
         feats, fmask, extra = self.condition(modality, rows, spans, run.rng)
-        if run.opts.token_noise > 0:
-            extra["history"] = corrupt_tokens(tokens, run.opts.token_noise, run.cfg.vq.codebook_size, run.rng)
+        noise = run.opts.token_noise
+        if modality == "audio" and run.opts.music_token_noise is not None:
+            noise = run.opts.music_token_noise
+        if noise > 0:
+            extra["history"] = corrupt_tokens(tokens, noise, run.cfg.vq.codebook_size, run.rng)
         glob, logits = self.gen(feats, fmask, modality, tokens, **extra)
         ce = F.cross_entropy(logits[tmask], tokens[tmask])
         acc = (logits.argmax(-1) == tokens)[tmask].float().mean()
