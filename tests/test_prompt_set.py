@@ -224,9 +224,9 @@ def test_follow_check_summaries():
 
 
 def test_real_rows_measure_the_test_clips_of_each_kind(tmp_path):
+    from ude_core.conditions.audio import AUDIO_DIM
     from ude_core.motion.features import encode
     from ude_core.motion.motion import Motion
-    from ude_core.conditions.audio import AUDIO_DIM
     from ude_research.data.dataset import AUDIO_PER_FRAME, Clip, MotionDataset
     from ude_research.eval.follow_check import real_rows, score
 
