@@ -85,7 +85,8 @@ def strip_segment(scene, name: str) -> tuple[Segment, float]:
     path = sound_file(strip)
     r = timeline.strip_range(name, *(getattr(strip, strip_attr(strip, k)) for k in (
         "frame_start", "frame_final_start", "frame_final_end", "animation_offset_start",
-        "animation_offset_end", "frame_duration")), strip.sound_offset, fps_of(scene))
+        "animation_offset_end", "frame_duration")),
+        getattr(strip, "sound_offset", 0.0), fps_of(scene))  # 4.2 strips have no sound_offset
     return Segment("audio", path=path, start=r.start, end=r.end), r.frame
 
 
