@@ -201,6 +201,30 @@ def test_bad_shard_and_unknown_job_keys(fake, tmp_path, capsys):
     assert "0 <= I < N" in capsys.readouterr().err
 
 
+class _Strip42:
+    """A sound strip as 4.2 has it: the old range names and no sound_offset (its wheel has no
+    Audaspace, so a real one cannot be made here)."""
+    __slots__ = ("name", "channel", "frame_start", "frame_final_start", "frame_final_end")
+
+
+def test_a_strip_we_add_on_42_plays_the_part_to_half_a_frame():
+    class Strips:
+        def new_sound(self, name, path, channel, frame_start):
+            strip = _Strip42()
+            strip.name, strip.channel, strip.frame_start = name, channel, frame_start
+            return strip
+
+    class Scene:
+        render = type("Render", (), {"fps": 24, "fps_base": 1.0})()
+        sequence_editor = type("Editor", (), {"strips": Strips(), "strips_all": []})()
+
+    strip = sequencer.add_sound_strip(Scene(), "song.wav", 2.23, 6.0, 37.4)
+    # file time at frame f: (f - frame_start) / fps; the part starts at the first whole frame, 38
+    assert strip.frame_final_start == 38
+    assert (38 - strip.frame_start) / 24 == pytest.approx(2.23 + 0.6 / 24, abs=0.5 / 24)
+    assert (strip.frame_final_end - strip.frame_start) / 24 == pytest.approx(6.0, abs=0.5 / 24)
+
+
 def test_module_runs_headless_as_a_command(tmp_path):
     """python -m ude_blender.batch, in its own process: bad input gets one line and exit 2."""
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT)}

@@ -300,6 +300,12 @@ def test_strip_settings_play_exactly_the_part(start, end, frame, fps):
                              10_000, v["sound_offset"], fps)
     assert r.start == pytest.approx(start, abs=1e-9) and r.frame == frame
     assert r.end == pytest.approx(end, abs=0.5 / fps)
+    # Without a sound offset (4.2) the start rounds to the nearest frame.
+    v = timeline.strip_settings(start, end, frame, fps, sub_frame=False)
+    assert v["sound_offset"] == 0.0
+    r = timeline.strip_range("s", v["frame_start"], v["frame_final_start"], v["frame_final_end"], 0, 0,
+                             10_000, 0.0, fps)
+    assert r.start == pytest.approx(start, abs=0.5 / fps + 1e-9) and r.frame == frame
 
 
 def test_chain_is_anchored_on_its_sound_strip():

@@ -105,7 +105,11 @@ def add_sound_strip(scene, path: str, start: float, end: float, frame: float, na
         strips = ed.sequences
     strip = strips.new_sound(name or os.path.basename(path)[:60], os.path.abspath(path), channel,
                              int(values["frame_start"]))
+    if not hasattr(strip, "sound_offset"):  # 4.2: no sub-frame offset, so round to a frame
+        values = timeline.strip_settings(file_start, end, first, fps, sub_frame=False)
+        setattr(strip, strip_attr(strip, "frame_start"), int(values["frame_start"]))
+    else:
+        strip.sound_offset = float(values["sound_offset"])
     for key in ("frame_final_start", "frame_final_end"):
         setattr(strip, strip_attr(strip, key), int(values[key]))
-    strip.sound_offset = float(values["sound_offset"])
     return strip

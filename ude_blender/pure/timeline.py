@@ -46,16 +46,18 @@ def strip_range(name: str, frame_start: float, frame_final_start: int, frame_fin
     return StripRange(start, end, frame)
 
 
-def strip_settings(start: float, end: float, frame: int, fps: float) -> dict:
+def strip_settings(start: float, end: float, frame: int, fps: float, sub_frame: bool = True) -> dict:
     """Strip values that play file seconds [start, end) from scene frame `frame` on.
 
     The whole frames of the start go into the trim (so the strip looks trimmed in the
-    sequencer) and the sub-frame remainder into sound_offset, so the sync is exact.
+    sequencer) and the sub-frame remainder into sound_offset, so the sync is exact. Without
+    `sub_frame` (4.2's sound strips have no sound_offset) the start rounds to the nearest
+    frame instead, half a frame off at most.
     """
-    n = math.floor(start * fps + 1e-9)
+    n = math.floor(start * fps + 1e-9) if sub_frame else round(start * fps)
     return {"frame_start": frame - n, "frame_final_start": frame,
             "frame_final_end": frame + max(1, round((end - start) * fps)),
-            "sound_offset": n / fps - start}
+            "sound_offset": n / fps - start if sub_frame else 0.0}
 
 
 @dataclass
