@@ -147,8 +147,38 @@ def test_table_from_toy_records():
               "timing": {"total_s": 1, "songs_s": 0, "generation_s": 0, "read_s": 0}, "notes": []}
     result["targets"] = mc.targets(result)
     assert modes["beat_sync"]["read_as_dance"] == 1.0 and modes["beat_sync"]["within_real_travel"] == 1.0
+    result["real_pairs"] = {"dance": mc.summarise([rec])}
     text = mc.table(result)
     assert "pace on tempo" in text and "wall time" in text and "a robot dances stiffly" in text
+    assert "pairs dance" in text
     result["prompts"] = "unsupported by this model"
     result["targets"] = mc.targets(result)
     assert "unsupported by this model" in mc.table(result)
+
+
+def test_real_pairs_measure_each_pair_against_its_own_music(monkeypatch):
+    from types import SimpleNamespace
+
+    from ude_core.conditions.audio import BEAT_COLUMN
+    from ude_research.eval import retrieval_model
+
+    j, beats = _beating(8.0, 0.5)  # dips at 120 BPM, in step with beats 0.25 + k * 0.5 s
+
+    def pair(name, content, on_beat, mirrored=False, split="test"):
+        feats = np.zeros((len(j) * 3, 438), np.float32)
+        b = beats if on_beat else beats + 9  # off the beat: the tracked beats move by 0.15 s
+        feats[np.rint(b).astype(int), BEAT_COLUMN] = 1.0
+        return SimpleNamespace(name=name, split=split, length=len(j), has_audio=True, feats=feats,
+                               tags={"content": content, "mirrored": mirrored, "music": {"bpm": 120.0}})
+
+    clips = [pair("dance", "dance-long", True), pair("walk", "walk", False),
+             pair("mirror", "dance-long", True, mirrored=True), pair("dance2", "dance-short", True, split="val")]
+    ds = SimpleNamespace(split=lambda s, audio=None: [c for c in clips if c.split == s],
+                         clip_audio=lambda c: c.feats)
+    monkeypatch.setattr(retrieval_model, "dataset_joints", lambda ds, c: j)
+    out = mc.real_pairs(ds, 12.0)
+    assert [r["clip"] for r in out["dance"]] == ["dance", "dance2"]  # the mirror left out
+    assert [r["clip"] for r in out["walk_run"]] == ["walk"]
+    on, off = out["dance"][0], out["walk_run"][0]
+    assert on["on_tempo"] and on["bas"] > 0.9 and on["bas"] > 1.5 * on["bas_random"]
+    assert off["on_tempo"] and off["bas"] < on["bas"]  # same pace, beats elsewhere

@@ -41,6 +41,11 @@ modes, `beat_sync` (the pipeline as shipped) and `model_alone` (`beat_sync=False
 - whole-body movement (`body_speed`): mean joint speed relative to the pelvis (m/s) of
   the arm joints, the leg joints and all joints, with --data against real dance.
 
+The yardstick (with --data, `real_pairs`): the data's own music pairs of the test and val
+splits (originals, the dance apart from the time-warped walks and runs), each measured
+against its own music with the same pace, BAS and controls: what the motion the model
+learns from scores on these measures.
+
 With --prompts the same songs are generated with prompts on the music segment, each with
 a property it should hold (`PROMPTS`), in the shipped mode; a model trained without
 `utt.audio_prompt` refuses them, and the report then says
@@ -371,6 +376,32 @@ def real_summary(rows: list[dict]) -> dict:
     return out
 
 
+def real_pairs(ds, seconds: float) -> dict[str, list[dict]]:
+    """The data's own music pairs of the test and val splits (originals of at least
+    REAL_MIN_SECONDS, cut to `seconds`), each measured against its own music as a sample is
+    against its song: what the pairs the model learns from score on pace and BAS. Keyed
+    "dance" and "walk_run" (the time-warped walks and runs)."""
+    from ude_core.conditions.audio import music_beats
+    from ude_research.eval.retrieval_model import EVAL_FPS, dataset_joints
+
+    pairs = [c for split in ("test", "val") for c in ds.split(split, audio=True)
+             if not c.tags.get("mirrored") and c.length >= REAL_MIN_SECONDS * EVAL_FPS]
+    songs = []
+    for k, c in enumerate(pairs):
+        beats = music_beats(ds.clip_audio(c))
+        tracked = natural_tempo(beats / BAS_FPS) or 0.0
+        songs.append({"index": k, "bpm": float(c.tags.get("music", {}).get("bpm", tracked)),
+                      "tracked_bpm": round(float(tracked), 2), "beats": beats})
+    out = {"dance": [], "walk_run": []}
+    for k, c in enumerate(pairs):
+        j = dataset_joints(ds, c)[:int(round(seconds * EVAL_FPS))]
+        other = songs[(k + 1) % len(songs)] if len(songs) > 1 else None
+        out["dance" if is_dance(c) else "walk_run"].append(
+            {"clip": c.name, "song": k, "bpm": songs[k]["bpm"], "tracked_bpm": songs[k]["tracked_bpm"],
+             "sample": 0, **measure(j, EVAL_FPS, songs[k], other)})
+    return out
+
+
 # --- generation ----------------------------------------------------------------------------
 
 def generate(pipe, songs: list[dict], samples: int, mode: str, prompt: str = "") -> list[dict]:
@@ -506,8 +537,9 @@ def table(result: dict) -> str:
     head = (f"{'mode':<12}{'n':>4}{'onTempo':>8}{'trackd':>8}{'BAS':>8}{'random':>8}{'ratio':>7}"
             f"{'other':>8}{'>1.5x':>7}{'disp/12s':>9}{'path/12s':>9}{'dance':>7}{'arms':>7}{'legs':>7}")
     lines += [head, "-" * len(head)]
-    for mode, s in result["modes"].items():
-        lines.append(f"{mode:<12}{s['samples']:>4}{_f(s['pace_on_tempo'])}{_f(s['pace_on_tempo_tracked'])}"
+    rows = [*result["modes"].items(), *((f"pairs {k}", v) for k, v in result.get("real_pairs", {}).items())]
+    for name, s in rows:
+        lines.append(f"{name:<12}{s['samples']:>4}{_f(s['pace_on_tempo'])}{_f(s['pace_on_tempo_tracked'])}"
                      f"{_f(s['bas'])}{_f(s['bas_random'])}{_f(s['bas_over_random'], 7, 2)}{_f(s['bas_other_song'])}"
                      f"{_f(s['share_bas_over_1.5x_random'], 7, 2)}"
                      f"{_f(float(np.median(s['displacement_per_12s'])), 9, 2)}"
@@ -523,7 +555,8 @@ def table(result: dict) -> str:
                      f"p95 {real['displacement_per_12s']['p95']}; path max {real['path_per_12s']['max']} "
                      f"p95 {real['path_per_12s']['p95']} m")
     lines.append("(disp/path: medians in m per 12 s; onTempo vs the rendered tempo, trackd vs the tracked one; "
-                 "BAS vs tracked beats; random: same motion vs as many random beats; other: vs another song's beats)")
+                 "BAS vs tracked beats; random: same motion vs as many random beats; other: vs another song's beats;"
+                 " pairs: the data's own music pairs of test and val, each against its own music)")
     for mode, s in result["modes"].items():
         lines.append(f"{mode}: paces {s['pace_bpm']}")
         lines.append(f"{mode}: off tempo " + (", ".join(f"song {o['song']} ({o['bpm']:g} BPM) sample {o['sample']}: "
@@ -623,6 +656,8 @@ def run(model=None, songs: int = 12, seconds: float = TRAVEL_SECONDS, samples: i
     else:
         notes.append("no --data: no real dance to compare travel and body speed with")
     result["modes"] = {mode: summarise(rs, real) for mode, rs in rows.items()}
+    pairs = real_pairs(ds, seconds) if ds is not None else {}
+    result["real_pairs"] = {kind: summarise(rs, real) for kind, rs in pairs.items() if rs}
     if prompts:
         result["prompts"] = ("unsupported by this model" if prompt_rows is None else
                              {p: summarise_prompt(rs, PROMPTS[p]) for p, rs in prompt_rows.items()})
@@ -635,6 +670,8 @@ def run(model=None, songs: int = 12, seconds: float = TRAVEL_SECONDS, samples: i
         result["prompt_samples"] = _strip([r for rs in prompt_rows.values() for r in rs])
     if real_rows:
         result["real_dance_clips"] = _strip(real_rows)
+    if pairs:
+        result["real_pair_clips"] = [r for rs in pairs.values() for r in rs]
     return result
 
 
