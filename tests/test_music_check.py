@@ -172,12 +172,12 @@ def test_real_pairs_measure_each_pair_against_its_own_music(monkeypatch):
                                tags={"content": content, "mirrored": mirrored, "music": {"bpm": 120.0}})
 
     clips = [pair("dance", "dance-long", True), pair("walk", "walk", False),
-             pair("mirror", "dance-long", True, mirrored=True), pair("dance2", "dance-short", True, split="val")]
+             pair("mirror", "dance-long", True, mirrored=True), pair("dance2", "dance-short", True, split="train")]
     ds = SimpleNamespace(split=lambda s, audio=None: [c for c in clips if c.split == s],
                          clip_audio=lambda c: c.feats)
     monkeypatch.setattr(retrieval_model, "dataset_joints", lambda ds, c: j)
     out = mc.real_pairs(ds, 12.0)
-    assert [r["clip"] for r in out["dance"]] == ["dance", "dance2"]  # the mirror left out
+    assert [r["clip"] for r in out["dance"]] == ["dance2", "dance"]  # every split, the mirror left out
     assert [r["clip"] for r in out["walk_run"]] == ["walk"]
     on, off = out["dance"][0], out["walk_run"][0]
     assert on["on_tempo"] and on["bas"] > 0.9 and on["bas"] > 1.5 * on["bas_random"]

@@ -41,10 +41,10 @@ modes, `beat_sync` (the pipeline as shipped) and `model_alone` (`beat_sync=False
 - whole-body movement (`body_speed`): mean joint speed relative to the pelvis (m/s) of
   the arm joints, the leg joints and all joints, with --data against real dance.
 
-The yardstick (with --data, `real_pairs`): the data's own music pairs of the test and val
-splits (originals, the dance apart from the time-warped walks and runs), each measured
-against its own music with the same pace, BAS and controls: what the motion the model
-learns from scores on these measures.
+The yardstick (with --data, `real_pairs`): the data's own music pairs of every split
+(originals, the dance apart from the time-warped walks and runs), each measured against
+its own music with the same pace, BAS and controls: what the motion the model learns
+from scores on these measures.
 
 With --prompts the same songs are generated with prompts on the music segment, each with
 a property it should hold (`PROMPTS`), in the shipped mode; a model trained without
@@ -377,14 +377,15 @@ def real_summary(rows: list[dict]) -> dict:
 
 
 def real_pairs(ds, seconds: float) -> dict[str, list[dict]]:
-    """The data's own music pairs of the test and val splits (originals of at least
-    REAL_MIN_SECONDS, cut to `seconds`), each measured against its own music as a sample is
-    against its song: what the pairs the model learns from score on pace and BAS. Keyed
-    "dance" and "walk_run" (the time-warped walks and runs)."""
+    """The data's own music pairs of every split (originals of at least REAL_MIN_SECONDS,
+    cut to `seconds`), each measured against its own music as a sample is against its
+    song: what the pairs the model learns from score on pace and BAS. Keyed "dance" and
+    "walk_run" (the time-warped walks and runs). The test and val splits alone hold only
+    two dances, so the train split is in."""
     from ude_core.conditions.audio import music_beats
     from ude_research.eval.retrieval_model import EVAL_FPS, dataset_joints
 
-    pairs = [c for split in ("test", "val") for c in ds.split(split, audio=True)
+    pairs = [c for split in ("train", "val", "test") for c in ds.split(split, audio=True)
              if not c.tags.get("mirrored") and c.length >= REAL_MIN_SECONDS * EVAL_FPS]
     songs = []
     for k, c in enumerate(pairs):
@@ -556,7 +557,7 @@ def table(result: dict) -> str:
                      f"p95 {real['path_per_12s']['p95']} m")
     lines.append("(disp/path: medians in m per 12 s; onTempo vs the rendered tempo, trackd vs the tracked one; "
                  "BAS vs tracked beats; random: same motion vs as many random beats; other: vs another song's beats;"
-                 " pairs: the data's own music pairs of test and val, each against its own music)")
+                 " pairs: the data's own music pairs, each against its own music)")
     for mode, s in result["modes"].items():
         lines.append(f"{mode}: paces {s['pace_bpm']}")
         lines.append(f"{mode}: off tempo " + (", ".join(f"song {o['song']} ({o['bpm']:g} BPM) sample {o['sample']}: "
