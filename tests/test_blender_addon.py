@@ -310,7 +310,7 @@ def test_skinned_smpl_body_from_the_users_model_file(fake, tmp_path):
     pytest.importorskip("smplx")
     from ude_blender import prefs
 
-    path = fake_smpl_model(tmp_path / "SMPL_NEUTRAL.npz")
+    fake_smpl_model(tmp_path / "SMPL_NEUTRAL.npz")  # found by its folder below
     scene = bpy.context.scene
     scene.ude.body = "SMPL"
     add_text(scene, seconds=1.0)
