@@ -658,7 +658,7 @@ def run(model=None, songs: int = 12, seconds: float = TRAVEL_SECONDS, samples: i
         notes.append("no --data: no real dance to compare travel and body speed with")
     result["modes"] = {mode: summarise(rs, real) for mode, rs in rows.items()}
     pairs = real_pairs(ds, seconds) if ds is not None else {}
-    result["real_pairs"] = {kind: summarise(rs, real) for kind, rs in pairs.items() if rs}
+    result["real_pairs"] = {kind: summarise(rs) for kind, rs in pairs.items() if rs}  # real pairs: no travel test
     if prompts:
         result["prompts"] = ("unsupported by this model" if prompt_rows is None else
                              {p: summarise_prompt(rs, PROMPTS[p]) for p, rs in prompt_rows.items()})
