@@ -89,6 +89,7 @@ def check_seconds(seconds, what: str = "seconds") -> float:
 
 MAX_BEAT_ACCENT = 0.6  # beyond it the motion all but stops on every beat
 MAX_PROMPT_WEIGHT = 3.0  # beyond it the prompt's vector is far outside what training showed
+MAX_DRAFTS = 16  # each draft is sampled, so the UTT's time grows with them
 
 
 @dataclass(frozen=True)
@@ -108,6 +109,7 @@ class Options:
     beat_accent: float = 0.3  # with beat_sync: how much the motion eases into each beat (0: not at all)
     prompt_weight: float = 1.0  # a music segment's prompt: 0 ignores it, 1 as trained, more insists
     beat_joins: bool = True  # a text segment next to music ends or starts on a beat of it (inference/chain.py)
+    drafts: int | None = None  # text: drafts per take, the one moving most like the retrieved clips kept; None: the model's
 
     def validate(self) -> "Options":
         if self.decoder not in ("vq", "dmd"):
@@ -124,6 +126,8 @@ class Options:
             raise UDEError(f"top_k must be 0 (all tokens) or more, got {self.top_k}")
         if self.top_p is not None and not 0 < self.top_p <= 1:
             raise UDEError(f"top_p must be in (0, 1], got {self.top_p}")
+        if self.drafts is not None and not 1 <= self.drafts <= MAX_DRAFTS:
+            raise UDEError(f"drafts must be between 1 and {MAX_DRAFTS}, got {self.drafts}")
         if self.audio_hop is not None and not 1 <= self.audio_hop <= 40:
             raise UDEError(f"audio_hop must be between 1 and 40 tokens, got {self.audio_hop}")
         if not (math.isfinite(self.beat_accent) and 0 <= self.beat_accent <= MAX_BEAT_ACCENT):

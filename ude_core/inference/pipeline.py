@@ -41,6 +41,7 @@ import numpy as np
 from ..post import beatsync
 from ..motion import features as feats
 from ..errors import Cancelled, UDEError
+from . import rerank
 from .chain import SegmentPlan, plan_chain
 from .job import Options, Segment, decode_seed
 from .provenance import model_info, provenance_record
@@ -195,7 +196,38 @@ class UDEPipeline:
         return dict(temperature=o.temperature, top_k=top_k or None, top_p=o.top_p, generator=ctx.generator)
 
     def _text_tokens(self, seg: Segment, n: int, prefix, ctx: _Context, batch: int):
-        """n tokens for a text segment; beyond the UTT's block, slide with half a block of context."""
+        """n tokens for a text segment, each take the best of the options' drafts (rerank.py)
+        where the model retrieves clips."""
+        o = ctx.options
+        drafts = self.config.drafts if o.drafts is None else o.drafts
+        if drafts <= 1 or self.retrieval is None:
+            return self._draw_text(seg, n, prefix, ctx, batch)[0]
+        rows = None if prefix is None else prefix.repeat_interleave(drafts, dim=0)
+        tokens, retrieved = self._draw_text(seg, n, rows, ctx, batch * drafts)
+        ctx.progress("choosing among drafts", 0.0)
+        window = tokens[:, :self.config.window_tokens]
+        described = np.stack([rerank.describe(j, self.config.fps) for j in self._vq_joints(window)])
+        ref_tokens, ref_mask = (t[0] for t in retrieved)
+        refs = [rerank.describe(j, self.config.fps) for t, m in zip(ref_tokens, ref_mask) if m.sum() >= 2
+                for j in self._vq_joints(t[m][None])]
+        best = [take * drafts + rerank.pick(described[take * drafts:(take + 1) * drafts], np.array(refs))
+                for take in range(batch)]
+        return tokens[best]
+
+    def _vq_joints(self, tokens) -> list[np.ndarray]:
+        """Tokens (B, N) -> the VQ decoder's world joints (N*4, 24, 3) per row."""
+        import torch
+
+        with torch.inference_mode():
+            frames = self.bundle.vq.decode(tokens)
+        mean = self._stat("motion_mean", self.config.frame_dim)
+        std = self._stat("motion_std", self.config.frame_dim)
+        return [feats.decode(f, self.frame_repr, fps=self.config.fps).joints()
+                for f in (frames * std + mean).numpy()]
+
+    def _draw_text(self, seg: Segment, n: int, prefix, ctx: _Context, batch: int):
+        """n tokens (batch, n) for a text segment and the retrieved clips' (tokens, mask)
+        (None without retrieval); beyond the UTT's block, slide with half a block of context."""
         import torch
 
         utt = self.bundle.utt
@@ -214,7 +246,7 @@ class UDEPipeline:
             new.append(out[:, tail.shape[1]:])
             done += step
             tail = out[:, -context:]
-        return torch.cat(new, dim=1)
+        return torch.cat(new, dim=1), cond_kw.get("retrieved")
 
     def _audio_tokens(self, seg: Segment, raw: np.ndarray, prefix, ctx: _Context, batch: int):
         """The authors' sliding window over raw features (N, 438), see the module docstring."""
@@ -512,7 +544,9 @@ class UDEPipeline:
 
     def _provenance(self, plans, options: Options, take: int, regenerated: int | None = None) -> dict:
         resolved = {"top_k": self.config.top_k if options.top_k is None else options.top_k,
-                    "audio_hop": options.audio_hop or self.config.audio_hop}
+                    "audio_hop": options.audio_hop or self.config.audio_hop,
+                    "drafts": (self.config.drafts if options.drafts is None else options.drafts)
+                    if self.retrieval is not None else 1}
         if options.decoder == "dmd":
             resolved["steps"] = options.steps or self.config.dmd.sample_steps
         return provenance_record(self.model_info, plans, options, take, fps=self.config.fps,

@@ -128,6 +128,9 @@ class UDEConfig:
     # Sampling default: draw each token among the k likeliest (0: from the whole distribution).
     # A trained model's setting: it cuts the tail where the prompt's rarer details get lost.
     top_k: int = 0
+    # Text segments: drafts drawn per take, the one moving most like the retrieved clips kept
+    # (inference/rerank.py); 1 draws one. Needs utt.retrieval.
+    drafts: int = 1
     audio_dim: int = 438
     audio_fps: int = 60
     vq: VQConfig = field(default_factory=VQConfig)
@@ -187,6 +190,7 @@ class UDEConfig:
         need(self.utt.block_size >= self.window_tokens, "utt.block_size must hold a window of tokens")
         need(1 <= self.audio_hop <= self.window_tokens, "audio_hop must be between 1 and a window of tokens")
         need(20 <= self.beat_sync_bpm <= 300, "beat_sync_bpm must be between 20 and 300")
+        need(1 <= self.drafts <= 16, f"drafts must be between 1 and 16, got {self.drafts}")
         need(0 <= self.top_k <= self.vq.codebook_size,
              f"top_k must be between 0 (off) and the codebook size {self.vq.codebook_size}, got {self.top_k}")
         need(self.dmd.schedule in ("linear", "cosine"), f"unknown diffusion schedule {self.dmd.schedule!r}")

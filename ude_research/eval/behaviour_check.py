@@ -295,8 +295,9 @@ def main(argv=None) -> int:
     p.add_argument("--temperature", type=float, default=Options.temperature, help="the UTT's sampling")
     p.add_argument("--top-k", type=int, help="default: the model's")
     p.add_argument("--top-p", type=float)
+    p.add_argument("--drafts", type=int, help="text: drafts per sample, the best kept (default: the model's)")
     a = p.parse_args(argv)
-    sampling = {"temperature": a.temperature, "top_k": a.top_k, "top_p": a.top_p}
+    sampling = {"temperature": a.temperature, "top_k": a.top_k, "top_p": a.top_p, "drafts": a.drafts}
     pipe = UDEPipeline.load(a.model)
     ds = None
     if a.data:

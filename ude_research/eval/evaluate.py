@@ -79,6 +79,7 @@ class EvalOptions:
     temperature: float = Options.temperature  # the UTT's sampling, as in `ude generate`
     top_k: int | None = Options.top_k
     top_p: float | None = Options.top_p
+    drafts: int | None = Options.drafts  # text: drafts per clip, the best kept (rerank.py); None: the model's
 
 
 class _DatasetMusicPipeline(UDEPipeline):
@@ -266,7 +267,8 @@ def evaluate(opts: EvalOptions, text_encoder=None) -> dict:
         "format": FORMAT, "format_version": FORMAT_VERSION,
         "model": model_dir.name, "data": ds.root.name, "split": opts.split,  # names: the file ships with the model
         "options": {k: v for k, v in asdict(opts).items() if k not in ("data", "model", "text_weights")}
-                   | {"samples_per_clip": 1, "top_k": bundle.config.top_k if opts.top_k is None else opts.top_k},
+                   | {"samples_per_clip": 1, "top_k": bundle.config.top_k if opts.top_k is None else opts.top_k,
+                      "drafts": bundle.config.drafts if opts.drafts is None else opts.drafts},
         "clips": {"text": len(text), "music": len(music), "skipped": skipped,
                   "nearest_neighbour_music": len(nn_music_idx)},
         "protocol": {
@@ -316,7 +318,7 @@ def _sampling(opts: EvalOptions) -> dict:
     """The generation Options that an evaluation shares with `ude generate`."""
     return dict(decoder=opts.decoder, steps=opts.steps, cleanup=opts.cleanup, audio_hop=opts.audio_hop,
                 beat_sync=opts.beat_sync, beat_accent=opts.beat_accent, temperature=opts.temperature,
-                top_k=opts.top_k, top_p=opts.top_p)
+                top_k=opts.top_k, top_p=opts.top_p, drafts=opts.drafts)
 
 
 def _generate(pipe, ds, text, music, opts: EvalOptions) -> tuple[list, list]:
@@ -558,6 +560,7 @@ def cmd_eval(a) -> int:
                        decoder=a.decoder, steps=a.steps, limit=a.limit, text_weights=a.text_weights,
                        cleanup=a.cleanup, audio_hop=a.audio_hop, beat_sync=a.beat_sync,
                        beat_accent=a.beat_accent, temperature=a.temperature, top_k=a.top_k, top_p=a.top_p,
+                       drafts=a.drafts,
                        evaluator_steps=a.evaluator_steps, device=a.device)
     if not Path(a.json).parent.is_dir():
         raise UDEError(f"{a.json}: folder {Path(a.json).parent} does not exist")
@@ -628,6 +631,8 @@ def add_eval_parser(subparsers) -> argparse.ArgumentParser:
                    help=f"the UTT's sampling temperature (default {Options.temperature})")
     p.add_argument("--top-k", type=int, help="sample among the k likeliest tokens (default: the model's; 0: all)")
     p.add_argument("--top-p", type=float, help="nucleus sampling (default: off)")
+    p.add_argument("--drafts", type=int, help="text: drafts per clip, the one moving most like the "
+                                              "retrieved clips kept (default: the model's)")
     p.add_argument("--text-weights", help="CLIP ViT-B/32 weights, for a model trained with CLIP")
     p.add_argument("--out", help="train-evaluator: the evaluator folder to write")
     p.add_argument("--evaluator-steps", type=int, default=2000, help="evaluator training steps")

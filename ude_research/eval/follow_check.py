@@ -2,7 +2,7 @@
 
     python -m ude_research.eval.follow_check [--model DIR] [--seeds 3] [--seconds 4]
         [--kinds walk bow ...] [--limit-per-kind N] [--evaluator DIR] [--data DATASET]
-        [--decoder vq|dmd] [--json OUT] [--cache JOINTS.npz]
+        [--decoder vq|dmd] [--drafts N] [--json OUT] [--cache JOINTS.npz]
 
 Every prompt of `prompt_set.PROMPTS` (written apart from the training texts) is generated
 `--seeds` times: one batched call per prompt with Options(seed=0, samples=S), so the S
@@ -104,10 +104,13 @@ def load_rows(path, meta: dict) -> dict:
         return {}
 
 
-def cached_generate(model, prompts: dict, samples: int, seconds: float, decoder: str, cache=None):
+def cached_generate(model, prompts: dict, samples: int, seconds: float, decoder: str, cache=None,
+                    drafts: int | None = None):
     """generate's rows, reading those the cache holds and generating only the others; the
     cache then holds what it held plus the new rows. Returns (rows, prompts generated)."""
     meta = {"model": model_stamp(model), "seconds": seconds, "decoder": decoder, "samples": samples}
+    if drafts is not None:
+        meta["drafts"] = drafts
     have = load_rows(cache, meta) if cache else {}
     need = {k: tuple(p for p in ps if any((k, p, s) not in have for s in range(samples)))
             for k, ps in prompts.items()}
@@ -115,7 +118,7 @@ def cached_generate(model, prompts: dict, samples: int, seconds: float, decoder:
     if need:
         from ude_core.inference.pipeline import UDEPipeline
 
-        new = generate(UDEPipeline.load(model), need, samples, seconds, {"decoder": decoder})
+        new = generate(UDEPipeline.load(model), need, samples, seconds, {"decoder": decoder, "drafts": drafts})
         have.update({(r["kind"], r["prompt"], r["sample"]): r for r in new})
         if cache:
             save_rows(cache, list(have.values()), meta)
@@ -288,12 +291,12 @@ def table(result: dict) -> str:
 
 
 def run(model=None, seeds: int = 3, seconds: float = 4.0, kinds=None, limit: int | None = None,
-        evaluator=None, data=None, decoder: str = "vq", cache=None) -> dict:
+        evaluator=None, data=None, decoder: str = "vq", cache=None, drafts: int | None = None) -> dict:
     t0 = time.monotonic()
     prompts = select_prompts(kinds, limit)
     notes = [f"samples per prompt are draws 0..{seeds - 1} of one batched call with seed 0"]
     t1 = time.monotonic()
-    rows, generated = cached_generate(model, prompts, seeds, seconds, decoder, cache)
+    rows, generated = cached_generate(model, prompts, seeds, seconds, decoder, cache, drafts)
     if cache and generated < sum(len(p) for p in prompts.values()):
         notes.append(f"{sum(len(p) for p in prompts.values()) - generated} prompts' motions read from {cache}")
     gen_s = time.monotonic() - t1
@@ -314,7 +317,7 @@ def run(model=None, seeds: int = 3, seconds: float = 4.0, kinds=None, limit: int
                      "training texts) and no real test clips")
     per_kind = summarise(rows, prompts)
     result = {"model": str(model or "built-in"), "seconds": seconds, "samples_per_prompt": seeds,
-              "decoder": decoder, "prompts": sum(len(p) for p in prompts.values()),
+              "decoder": decoder, "drafts": drafts, "prompts": sum(len(p) for p in prompts.values()),
               "kinds": per_kind, "overall": overall(rows, per_kind), "speed_order": speed_order(rows)}
     if ds is not None:
         # short commands ("walk", "run!") can coincide with a training text; the headline
@@ -353,13 +356,15 @@ def main(argv=None) -> int:
     p.add_argument("--evaluator", help=f"evaluator folder for the read-back (default {DEFAULT_EVALUATOR})")
     p.add_argument("--data", help="dataset folder: the read-back's prototypes and the real test clips")
     p.add_argument("--decoder", choices=("vq", "dmd"), default="vq")
+    p.add_argument("--drafts", type=int, help="drafts per sample, the best kept (default: the model's)")
     p.add_argument("--json", help="write the result (with every sample's row) here")
     p.add_argument("--cache", help="npz of generated joints: the prompts it holds with these settings "
                                    "are read, not generated (to rescore); new ones are added to it")
     a = p.parse_args(argv)
     if not 1 <= a.seeds <= 64:
         raise SystemExit("follow_check: --seeds must be between 1 and 64")
-    result = run(a.model, a.seeds, a.seconds, a.kinds, a.limit_per_kind, a.evaluator, a.data, a.decoder, a.cache)
+    result = run(a.model, a.seeds, a.seconds, a.kinds, a.limit_per_kind, a.evaluator, a.data, a.decoder, a.cache,
+                 a.drafts)
     print(table(result))
     if a.json:
         from ude_research.eval.evaluate import write_json
