@@ -483,6 +483,15 @@ def write_json(result: dict, path: str | Path) -> Path:
     return path
 
 
+def report(result: dict, text: str, path: str | Path | None) -> int:
+    """A check's ending: its table printed, its result written to `path` (atomically: a
+    stopped run leaves no half file) when one is given; exit status 0."""
+    print(text)
+    if path:
+        write_json(result, path)
+    return 0
+
+
 def _fmt(value, kind: str) -> str:
     if value is None or (isinstance(value, float) and not np.isfinite(value)):
         return "–"

@@ -365,12 +365,9 @@ def main(argv=None) -> int:
         raise SystemExit("follow_check: --seeds must be between 1 and 64")
     result = run(a.model, a.seeds, a.seconds, a.kinds, a.limit_per_kind, a.evaluator, a.data, a.decoder, a.cache,
                  a.drafts)
-    print(table(result))
-    if a.json:
-        from ude_research.eval.evaluate import write_json
+    from ude_research.eval.evaluate import report
 
-        write_json(result, a.json)  # atomic: a stopped run leaves no half file
-    return 0
+    return report(result, table(result), a.json)
 
 
 if __name__ == "__main__":

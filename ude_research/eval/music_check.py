@@ -695,12 +695,9 @@ def main(argv=None) -> int:
     if not 2.0 <= a.seconds <= 600:
         raise SystemExit("music_check: --seconds must be between 2 and 600")
     result = run(a.model, a.songs, a.seconds, a.samples, False if a.no_read else a.evaluator, a.data, a.prompts)
-    print(table(result))
-    if a.json:
-        from ude_research.eval.evaluate import write_json
+    from ude_research.eval.evaluate import report
 
-        write_json(result, a.json)  # atomic: a stopped run leaves no half file
-    return 0
+    return report(result, table(result), a.json)
 
 
 if __name__ == "__main__":

@@ -166,12 +166,9 @@ def main(argv=None) -> int:
     if not 0.5 <= a.window_seconds <= 60:
         raise SystemExit("vq_check: --window-seconds must be between 0.5 and 60")
     result = run(a.data, a.model, tuple(a.splits), a.window_seconds)
-    print(table(result))
-    if a.json:
-        from ude_research.eval.evaluate import write_json
+    from ude_research.eval.evaluate import report
 
-        write_json(result, a.json)  # atomic: a stopped run leaves no half file
-    return 0
+    return report(result, table(result), a.json)
 
 
 if __name__ == "__main__":
