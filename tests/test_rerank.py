@@ -50,7 +50,7 @@ def test_pick_keeps_the_draft_nearest_the_references():
     assert rerank.pick(drafts, np.zeros((0, drafts.shape[1]))) == 0  # nothing retrieved: the first
 
 
-def test_drafts_in_the_pipeline(tmp_path):
+def test_drafts_in_the_pipeline(tmp_path, monkeypatch):
     """With retrieval, each take is one of its drafts, the one the references pick; one
     draft is the plain draw; a model without retrieval ignores the option."""
     from test_utt_additions import bundle_with_additions
@@ -64,11 +64,22 @@ def test_drafts_in_the_pipeline(tmp_path):
     plain = pipe.generate(seg, Options(cleanup=False, samples=2))
     one = pipe.generate(seg, Options(cleanup=False, samples=2, drafts=1))
     assert all(np.array_equal(a.tokens, b.tokens) for a, b in zip(plain, one))
-    many = pipe.generate(seg, Options(cleanup=False, samples=2, drafts=3))
     drawn = pipe.generate(seg, Options(cleanup=False, samples=6))  # the same draws, unpicked
+    many = pipe.generate(seg, Options(cleanup=False, samples=2, drafts=3))
     for take, m in enumerate(many):
         mine = [d.tokens for d in drawn[3 * take:3 * take + 3]]
         assert any(np.array_equal(m.tokens, t) for t in mine)
+    # the draft kept is the one pick chooses, among that take's own three, against both clips
+    seen = []
+
+    def last(drafts, refs):
+        seen.append((len(drafts), len(refs)))
+        return len(drafts) - 1
+
+    monkeypatch.setattr(rerank, "pick", last)
+    picked = pipe.generate(seg, Options(cleanup=False, samples=2, drafts=3))
+    assert seen == [(3, 2), (3, 2)]
+    assert all(np.array_equal(m.tokens, drawn[3 * take + 2].tokens) for take, m in enumerate(picked))
     assert many[0].provenance["resolved"]["drafts"] == 3
     bare = UDEPipeline.load(init_bundle(tmp_path / "plain", default_config()))
     a = bare.generate(seg, Options(cleanup=False, drafts=4))[0]

@@ -206,24 +206,27 @@ class UDEPipeline:
         tokens, retrieved = self._draw_text(seg, n, rows, ctx, batch * drafts)
         ctx.progress("choosing among drafts", 0.0)
         window = tokens[:, :self.config.window_tokens]
-        described = np.stack([rerank.describe(j, self.config.fps) for j in self._vq_joints(window)])
+        described = np.stack([rerank.describe(m.joints(), self.config.fps) for m in self._vq_motions(window)])
         ref_tokens, ref_mask = (t[0] for t in retrieved)
-        refs = [rerank.describe(j, self.config.fps) for t, m in zip(ref_tokens, ref_mask) if m.sum() >= 2
-                for j in self._vq_joints(t[m][None])]
+        refs = [rerank.describe(m.joints(), self.config.fps) for t, keep in zip(ref_tokens, ref_mask)
+                if keep.sum() >= 2 for m in self._vq_motions(t[keep][None])]
         best = [take * drafts + rerank.pick(described[take * drafts:(take + 1) * drafts], np.array(refs))
                 for take in range(batch)]
         return tokens[best]
 
-    def _vq_joints(self, tokens) -> list[np.ndarray]:
-        """Tokens (B, N) -> the VQ decoder's world joints (N*4, 24, 3) per row."""
+    def _vq_motions(self, tokens) -> list[Motion]:
+        """Tokens (B, N) -> the VQ decoder's motion, one per row (one window: drafts and
+        retrieved clips are compared over at most 8 s)."""
         import torch
 
         with torch.inference_mode():
-            frames = self.bundle.vq.decode(tokens)
+            return self._motions(self.bundle.vq.decode(tokens))
+
+    def _motions(self, frames) -> list[Motion]:
+        """Normalised frames (B, T, D) -> one Motion per row."""
         mean = self._stat("motion_mean", self.config.frame_dim)
         std = self._stat("motion_std", self.config.frame_dim)
-        return [feats.decode(f, self.frame_repr, fps=self.config.fps).joints()
-                for f in (frames * std + mean).numpy()]
+        return [feats.decode(f, self.frame_repr, fps=self.config.fps) for f in (frames * std + mean).numpy()]
 
     def _draw_text(self, seg: Segment, n: int, prefix, ctx: _Context, batch: int):
         """n tokens (batch, n) for a text segment and the retrieved clips' (tokens, mask)
@@ -515,9 +518,7 @@ class UDEPipeline:
         own = replace(ctx, generator=torch.Generator().manual_seed(decode_seed(o.seed, take)))
         frames = self._decode(torch.as_tensor(np.asarray(tokens, dtype=np.int64))[None], own)
         ctx.progress("decoding", 1.0)
-        mean = self._stat("motion_mean", self.config.frame_dim)
-        std = self._stat("motion_std", self.config.frame_dim)
-        m = feats.decode((frames * std + mean).numpy()[0], self.frame_repr, fps=self.config.fps)
+        m = self._motions(frames)[0]
         spans, first = [], 0  # (first frame, end frame, output frames, sync) per segment
         for p in plans:
             spans.append((first, first + p.tokens * d, p.frames, p.sync))

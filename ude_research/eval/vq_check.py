@@ -80,17 +80,19 @@ def measure_window(real_j: np.ndarray, rec_j: np.ndarray, tokens: np.ndarray, ki
     return row
 
 
-def _ratio(rows, key: str) -> float | None:
-    """Mean over windows of decoded / real, over the windows whose real value is not ~0."""
-    r = [w[f"{key}_vq"] / w[f"{key}_real"] for w in rows if w[f"{key}_real"] > 1e-3]
-    return round(float(np.mean(r)), 3) if r else None
+def _ratios(rows, key: str) -> list[float]:
+    """Decoded / real per window, over the windows whose real value is not ~0."""
+    return [w[f"{key}_vq"] / w[f"{key}_real"] for w in rows if w[f"{key}_real"] > 1e-3]
+
+
+def _rounded(values, reduce) -> float | None:
+    return round(float(reduce(values)), 3) if values else None
 
 
 def summarise(rows: list[dict]) -> dict:
-    out = {"windows": len(rows), "limb_ratio": _ratio(rows, "limb"),
-           "limb_ratio_min": round(min((w["limb_vq"] / w["limb_real"] for w in rows if w["limb_real"] > 1e-3),
-                                       default=float("nan")), 3),
-           "root_ratio": _ratio(rows, "root"),
+    limb = _ratios(rows, "limb")
+    out = {"windows": len(rows), "limb_ratio": _rounded(limb, np.mean), "limb_ratio_min": _rounded(limb, min),
+           "root_ratio": _rounded(_ratios(rows, "root"), np.mean),
            "repeated_tokens": round(float(np.mean([w["repeated"] for w in rows])), 3)}
     kinds = sorted({k for w in rows for k in w["kinds"]})
     if kinds:
