@@ -535,12 +535,12 @@ def table(result: dict) -> str:
              f"seeds {result['songs'][0]['seed']}.. (>= 2**31, outside the build's)"]
     lines.append("songs: " + ", ".join(f"{s['genre']}@{s['bpm']:g}(tracked {s.get('tracked_bpm')})"
                                        for s in result["songs"]))
-    head = (f"{'mode':<12}{'n':>4}{'onTempo':>8}{'trackd':>8}{'BAS':>8}{'random':>8}{'ratio':>7}"
+    head = (f"{'mode':<15}{'n':>4}{'onTempo':>8}{'trackd':>8}{'BAS':>8}{'random':>8}{'ratio':>7}"
             f"{'other':>8}{'>1.5x':>7}{'disp/12s':>9}{'path/12s':>9}{'dance':>7}{'arms':>7}{'legs':>7}")
     lines += [head, "-" * len(head)]
     rows = [*result["modes"].items(), *((f"pairs {k}", v) for k, v in result.get("real_pairs", {}).items())]
     for name, s in rows:
-        lines.append(f"{name:<12}{s['samples']:>4}{_f(s['pace_on_tempo'])}{_f(s['pace_on_tempo_tracked'])}"
+        lines.append(f"{name:<15}{s['samples']:>4}{_f(s['pace_on_tempo'])}{_f(s['pace_on_tempo_tracked'])}"
                      f"{_f(s['bas'])}{_f(s['bas_random'])}{_f(s['bas_over_random'], 7, 2)}{_f(s['bas_other_song'])}"
                      f"{_f(s['share_bas_over_1.5x_random'], 7, 2)}"
                      f"{_f(float(np.median(s['displacement_per_12s'])), 9, 2)}"
@@ -548,7 +548,7 @@ def table(result: dict) -> str:
                      f"{_f(s['body_speed']['arms'], 7, 2)}{_f(s['body_speed']['legs'], 7, 2)}")
     real = result.get("real_dance")
     if real and real.get("clips"):
-        lines.append(f"{'real dance':<12}{real['clips']:>4}{'':>54}"
+        lines.append(f"{'real dance':<15}{real['clips']:>4}{'':>54}"
                      f"{_f(real['displacement_per_12s']['median'], 9, 2)}{_f(real['path_per_12s']['median'], 9, 2)}"
                      f"{_f(real.get('read_as_dance'), 7, 2)}{_f(real['body_speed']['arms']['mean'], 7, 2)}"
                      f"{_f(real['body_speed']['legs']['mean'], 7, 2)}")
