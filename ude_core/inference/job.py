@@ -38,6 +38,7 @@ from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
 from ..errors import UDEError, unknown_keys
+from ..models.config import MAX_DRAFTS
 
 MAX_SECONDS = 30 * 60.0  # longer than any song we expect; beyond this is surely a typo
 MAX_JOB_BYTES = 1 << 20
@@ -89,7 +90,6 @@ def check_seconds(seconds, what: str = "seconds") -> float:
 
 MAX_BEAT_ACCENT = 0.6  # beyond it the motion all but stops on every beat
 MAX_PROMPT_WEIGHT = 3.0  # beyond it the prompt's vector is far outside what training showed
-MAX_DRAFTS = 16  # each draft is sampled, so the UTT's time grows with them
 
 
 @dataclass(frozen=True)

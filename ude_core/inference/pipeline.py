@@ -195,12 +195,15 @@ class UDEPipeline:
         top_k = self.config.top_k if o.top_k is None else o.top_k
         return dict(temperature=o.temperature, top_k=top_k or None, top_p=o.top_p, generator=ctx.generator)
 
+    def _drafts(self, o: Options) -> int:
+        """Drafts per take: the options', else the model's; one without retrieval (nothing to compare with)."""
+        return (self.config.drafts if o.drafts is None else o.drafts) if self.retrieval is not None else 1
+
     def _text_tokens(self, seg: Segment, n: int, prefix, ctx: _Context, batch: int):
         """n tokens for a text segment, each take the best of the options' drafts (rerank.py)
         where the model retrieves clips."""
-        o = ctx.options
-        drafts = self.config.drafts if o.drafts is None else o.drafts
-        if drafts <= 1 or self.retrieval is None:
+        drafts = self._drafts(ctx.options)
+        if drafts <= 1:
             return self._draw_text(seg, n, prefix, ctx, batch)[0]
         rows = None if prefix is None else prefix.repeat_interleave(drafts, dim=0)
         tokens, retrieved = self._draw_text(seg, n, rows, ctx, batch * drafts)
@@ -546,8 +549,7 @@ class UDEPipeline:
     def _provenance(self, plans, options: Options, take: int, regenerated: int | None = None) -> dict:
         resolved = {"top_k": self.config.top_k if options.top_k is None else options.top_k,
                     "audio_hop": options.audio_hop or self.config.audio_hop,
-                    "drafts": (self.config.drafts if options.drafts is None else options.drafts)
-                    if self.retrieval is not None else 1}
+                    "drafts": self._drafts(options)}
         if options.decoder == "dmd":
             resolved["steps"] = options.steps or self.config.dmd.sample_steps
         return provenance_record(self.model_info, plans, options, take, fps=self.config.fps,

@@ -30,6 +30,8 @@ from dataclasses import dataclass, field
 
 from ..errors import UDEError, unknown_keys
 
+MAX_DRAFTS = 16  # each draft is sampled, so the UTT's time grows with them
+
 
 @dataclass
 class VQConfig:
@@ -190,7 +192,7 @@ class UDEConfig:
         need(self.utt.block_size >= self.window_tokens, "utt.block_size must hold a window of tokens")
         need(1 <= self.audio_hop <= self.window_tokens, "audio_hop must be between 1 and a window of tokens")
         need(20 <= self.beat_sync_bpm <= 300, "beat_sync_bpm must be between 20 and 300")
-        need(1 <= self.drafts <= 16, f"drafts must be between 1 and 16, got {self.drafts}")
+        need(1 <= self.drafts <= MAX_DRAFTS, f"drafts must be between 1 and {MAX_DRAFTS}, got {self.drafts}")
         need(0 <= self.top_k <= self.vq.codebook_size,
              f"top_k must be between 0 (off) and the codebook size {self.vq.codebook_size}, got {self.top_k}")
         need(self.dmd.schedule in ("linear", "cosine"), f"unknown diffusion schedule {self.dmd.schedule!r}")
