@@ -56,12 +56,45 @@ def test_snap_moves_beats_onto_the_music_and_keeps_the_ends():
     assert len(inner) >= len(music) - 2 and np.all(np.isin(inner, music))
     np.testing.assert_allclose(src[1:-1] - inner, 0.1)
     steps = np.diff(dst) / np.diff(src)
+    assert steps.max() <= 1.5 + 1e-9 and steps.min() >= 1 / 1.5 - 1e-9
+    src, dst = beatsync.snap(motion, music, 10.0, max_stretch=1.25)
+    steps = np.diff(dst) / np.diff(src)
     assert steps.max() <= 1.25 + 1e-9 and steps.min() >= 1 / 1.25 - 1e-9
 
 
 def test_snap_leaves_beats_it_cannot_reach():
     src, dst = beatsync.snap([5.0], [2.0, 8.0], 10.0)  # the nearest beat is 3 s away: too far a stretch
     assert src.tolist() == [0.0, 10.0] and dst.tolist() == [0.0, 10.0]
+    src, dst = beatsync.snap([], [2.0, 8.0], 10.0)
+    assert src.tolist() == [0.0, 10.0] and dst.tolist() == [0.0, 10.0]
+
+
+def test_snap_follows_a_motion_that_drifts_off_the_music_and_back():
+    """The motion runs 20 % slow for 6 s, then catches up, a beat and a half late at most.
+    Its beats still land on music beats, in order; an extra twitch just after one beat
+    may take one beat's place, no more."""
+    music = grid(100, 30.0, offset=0.3)
+    slow = np.interp(music, [0.0, 6.0, 12.0, 30.0], [0.0, 7.2, 12.0, 30.0])
+    twitch = slow[5] + 0.2
+    src, dst = beatsync.snap(np.sort(np.append(slow, twitch)), music, 30.0)
+    inner = slow[(slow > 0.15) & (slow < 29.85)]
+    assert np.isin(src[1:-1], np.append(inner, twitch)).sum() >= len(inner) - 3
+    assert np.all(np.isin(dst[1:-1], music)) and np.all(np.diff(dst) > 0)
+    steps = np.diff(dst) / np.diff(src)
+    assert steps.max() <= 1.5 + 1e-9 and steps.min() >= 1 / 1.5 - 1e-9
+    late = src[1:-1] - dst[1:-1]
+    assert np.abs(late).max() < 0.6  # within a beat: never the drift of two beats
+
+
+def test_snap_keeps_aligning_after_a_stretch_with_no_beats():
+    """A still pose (no kinematic beat for 8 s) in a long song: the beats after it are
+    still moved, not left to the plain playback."""
+    music = grid(120, 120.0, offset=0.25)
+    motion = music + 0.12
+    motion = motion[(motion < 40.0) | (motion > 48.0)]
+    src, dst = beatsync.snap(motion, music, 120.0)
+    assert (src > 100.0).sum() >= 35
+    np.testing.assert_allclose(src[1:-1] - dst[1:-1], 0.12, atol=1e-9)
 
 
 def swaying(seconds, bpm, fps=20.0, phase=0.0):

@@ -9,7 +9,7 @@ Y up, metres, the motion starts facing +Z.
 Measured on the shipped model (4 s, 12 samples of each): a walk travels 1.06-1.29 m/s
 forwards; a right-hand wave holds the right wrist over the shoulder in 89-90 % of the
 frames and the pelvis within 0.07 m; a song moves the joints about the pelvis at
-0.30-1.34 m/s.
+0.37-0.94 m/s.
 The untrained model slides at ~12 m/s with the pelvis 0.2 m above the floor and the body
 frozen (0.02 m/s about the pelvis).
 """

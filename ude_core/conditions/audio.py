@@ -13,7 +13,9 @@ computation. The parts that need the whole song (dB reference level, tuning,
 tempo, beat tracking) are done on small whole-song arrays gathered from the chunks.
 
 The numbers are librosa's (the model was trained on them), computed by our own numpy
-code in audio_dsp without librosa or numba: no compile step on the first run.
+code in audio_dsp without librosa or numba: no compile step on the first run. One
+departure: the tempo the beats are tracked at is checked against its 2:3, 3:4, 4:3 and
+3:2 relatives (`metrical_tempo`), where librosa's prior alone often picks a wrong one.
 Decoding is libsndfile's (soundfile: wav, flac, ogg, mp3 and more) with soxr resampling;
 only formats libsndfile lacks go through librosa/audioread, when installed.
 """
@@ -307,12 +309,51 @@ def audio_features(samples: np.ndarray, chunk_seconds: float = 30.0,
         # beat_track's own tempo estimate, from the chunked 8 s tempogram's mean.
         tempo_mean = tempogram(onset, TEMPO_WIN, chunk * 4).mean(axis=0, dtype=np.float64)
         bpm = dsp.tempo(tempo_mean.astype(np.float32), SAMPLE_RATE, HOP_LENGTH)
+        bpm = metrical_tempo(tempo_mean, bpm)
         beats = dsp.beat_track(onset, bpm, SAMPLE_RATE / HOP_LENGTH)
         out[beats[beats < n], BEAT_COLUMN] = 1.0
 
     # Silence and degenerate inputs must still give usable numbers.
     np.nan_to_num(out, copy=False, nan=0.0, posinf=0.0, neginf=0.0)
     return out
+
+
+def metrical_tempo(tg_mean: np.ndarray, bpm: float) -> float:
+    """Of `bpm` (librosa's choice on the mean tempogram `tg_mean`, indexed by lag in
+    frames) and its 2:3, 3:4, 4:3 and 3:2 relatives, each moved to the tempogram's peak
+    within two frames, the tempo with the best metrical score: the autocorrelation at
+    its lag plus half of it at twice and at half the lag.
+
+    librosa's pick is the largest autocorrelation under a prior around 120 BPM. With
+    a busy hi-hat every quarter of a beat (half-time grooves, four on the floor) the
+    autocorrelation is nearly as high at 3/4 or 3/2 of the beat, and the prior then
+    often wins for a tempo that is no beat of the song: 124 for a 92 BPM groove. A real
+    beat also repeats at its double and its half (the bar, the eighth notes), a 3:4
+    relative's do not. Octaves (2:1) are left as librosa chose them: beat sync and
+    the measures take the motion's pace at the tempo, its half or its double alike.
+    """
+    frame_rate = SAMPLE_RATE / HOP_LENGTH
+    a = np.asarray(tg_mean, dtype=np.float64)
+
+    def at(lag: float) -> float:
+        i = int(round(lag))
+        return float(a[max(i - 1, 1):i + 2].max()) if 1 <= i < len(a) - 1 else 0.0
+
+    def score(lag: float) -> float:
+        return at(lag) + 0.5 * at(2 * lag) + 0.5 * at(lag / 2)
+
+    if not bpm > 0:
+        return bpm
+    lag0 = 60.0 * frame_rate / bpm
+    best, best_score = bpm, score(lag0)
+    for ratio in (2 / 3, 3 / 4, 4 / 3, 3 / 2):
+        i = int(round(lag0 / ratio))
+        if not 2 <= i < len(a) - 2:
+            continue
+        peak = i - 2 + int(np.argmax(a[i - 2:i + 3]))
+        if score(peak) > best_score:
+            best, best_score = 60.0 * frame_rate / peak, score(peak)
+    return float(best)
 
 
 def tempogram(onset: np.ndarray, win_length: int = TEMPOGRAM_WIN,

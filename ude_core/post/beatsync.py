@@ -13,7 +13,9 @@ make the training pairs (ude_research.data.music_pairs.pair_with_music):
    many tokens, at its own pace.
 3. `sync_span`: the decoded motion is played back `scale` times faster, so that it
    lasts as long as the music again, and time-warped (smoothly, each step between beats
-   stretched by at most 15-35 %) so that its kinematic beats land on the music's.
+   stretched by at most 35-50 %) so that its kinematic beats land on the beats it should
+   hit; `snap` pairs the two beat sequences by dynamic programming, so a motion that
+   runs a little slow or fast for a while still lands beat after beat.
 4. `accent`: the network's own beats are irregular and shallow (a tempo detector finds
    no steady pace in them), so the motion is also re-timed to ease into every beat it
    should hit (every music beat, every other one or every half, as the plan says): its
@@ -34,7 +36,9 @@ from ..motion.motion import Motion
 
 RATIOS = (1.0, 2.0, 0.5)  # music beats per motion beat; ties go to the first
 MAX_SCALE = 2.0  # never ask the model for more than twice (or less than half) the tokens
-MAX_STRETCHES = (1.15, 1.25, 1.35)  # local warp limits tried (see sync_span); 1.2-1.25 is best alone
+MAX_STRETCHES = (1.35, 1.5)  # local warp limits tried (see sync_span)
+STRETCH_COST, MISS_COST, EXTRA_COST = 4.0, 1.0, 0.5  # snap's alignment costs (see snap)
+SNAP_WINDOW = 5.0  # snap: seconds ahead it looks for the next anchor (see snap)
 ACCENT_WIDTH = 0.15  # the rate dip's standard deviation, in beat intervals: a short ease, not a sway
 
 
@@ -91,43 +95,57 @@ def stretch_features(raw: np.ndarray, scale: float, block: int = 8192) -> np.nda
     return np.nan_to_num(out, copy=False)
 
 
-def snap(motion_beats, music_beats, duration: float, tolerance: float = 0.5,
-         max_stretch: float = 1.25, edge: float = 0.15) -> tuple[np.ndarray, np.ndarray]:
-    """Anchors (src, dst) from 0 to `duration` that move motion beats onto music beats.
+def snap(motion_beats, target_beats, duration: float, max_stretch: float = 1.5,
+         edge: float = 0.15, reach: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """Anchors (src, dst) from 0 to `duration` that move motion beats onto target beats.
 
-    Each music beat takes the closest motion beat within `tolerance` of its beat
-    interval; the anchors are then kept in order, each step between them stretched by no
-    more than `max_stretch` either way (a beat that would break that is left where it
-    is). Beats within `edge` seconds of either end stay: the ends are fixed, so that
-    chained segments still meet.
+    The two beat sequences are aligned in order by dynamic programming: each anchor pairs
+    one motion beat with one target beat at most `reach` seconds from it, and between
+    anchors the motion plays at one rate within `max_stretch` of the plain playback. The
+    alignment minimises STRETCH_COST x the squared log rate of every step, plus
+    MISS_COST for every target beat no motion beat lands on and EXTRA_COST for every
+    motion beat left between anchors. (A nearest-beat match, anchor by anchor, cannot
+    see that the motion runs slower or faster than the music for a while: it pairs
+    beats that drift apart, or none.) Beats within `edge` seconds of either end stay:
+    the ends are fixed, so that chained segments still meet.
     """
     u = np.sort(np.asarray(motion_beats, dtype=np.float64))
-    b = np.sort(np.asarray(music_beats, dtype=np.float64))
-    u = u[(u > edge) & (u < duration - edge)]
-    b = b[(b > edge) & (b < duration - edge)]
-    src, dst = [0.0], [0.0]
-    if len(u) and len(b) >= 2:
-        ibi = np.gradient(b)  # each beat's local interval
-        k = np.clip(np.searchsorted(b, u), 1, len(b) - 1)
-        k = np.where(np.abs(u - b[k - 1]) <= np.abs(u - b[k]), k - 1, k)  # nearest beat
-        err = np.abs(u - b[k])
-        best: dict[int, int] = {}
-        for i in np.flatnonzero(err <= tolerance * ibi[k]):
-            if k[i] not in best or err[i] < err[best[k[i]]]:
-                best[int(k[i])] = int(i)
-        for key in sorted(best):
-            s, d = u[best[key]], b[key]
-            if s <= src[-1] or d <= dst[-1]:
-                continue
-            if 1 / max_stretch <= (d - dst[-1]) / (s - src[-1]) <= max_stretch:
-                src.append(s)
-                dst.append(d)
-        while len(src) > 1 and not 1 / max_stretch <= (duration - dst[-1]) / (duration - src[-1]) <= max_stretch:
-            src.pop()
-            dst.pop()
-    src.append(duration)
-    dst.append(duration)
-    return np.array(src), np.array(dst)
+    b = np.sort(np.asarray(target_beats, dtype=np.float64))
+    u = np.concatenate([[0.0], u[(u > edge) & (u < duration - edge)], [duration]])
+    b = np.concatenate([[0.0], b[(b > edge) & (b < duration - edge)], [duration]])
+    m, n = len(u) - 1, len(b) - 1  # the end anchors: u[m], b[n]
+    limit = np.log(max_stretch)
+    cost = np.full((m + 1, n + 1), np.inf)
+    cost[0, 0] = 0.0
+    link = np.zeros((m + 1, n + 1, 2), np.int64)
+
+    def relax(i: int, j: int, i2: int, j2: np.ndarray) -> bool:
+        """Anchor (i, j) followed by (i2, each of j2): keep the cheaper ways; any allowed?"""
+        rate = np.log((b[j2] - b[j]) / (u[i2] - u[i]))
+        c = cost[i, j] + STRETCH_COST * rate ** 2 + MISS_COST * (j2 - j - 1) + EXTRA_COST * (i2 - i - 1)
+        c[np.abs(rate) > limit] = np.inf
+        better = c < cost[i2, j2]
+        cost[i2, j2[better]] = c[better]
+        link[i2, j2[better]] = (i, j)
+        return bool(np.isfinite(c).any())
+
+    for i in range(m):
+        for j in np.flatnonzero(np.isfinite(cost[i, :n])):
+            relax(i, j, m, np.array([n]))  # the end, from (0, 0) the plain playback: a way always exists
+            # Next anchors up to SNAP_WINDOW s ahead, or further until one is allowed: two
+            # anchors that far apart, each within `reach` of its beat, always fit the limit,
+            # so a stretch with no match does not cut the alignment short.
+            for i2 in range(i + 1, m):
+                lo, hi = np.searchsorted(b, [u[i2] - reach, u[i2] + reach])
+                allowed = relax(i, j, i2, np.arange(max(lo, j + 1), min(hi, n)))
+                if allowed and u[i2] - u[i] > SNAP_WINDOW:
+                    break
+    src, dst, (i, j) = [], [], (m, n)
+    while (i, j) != (0, 0):
+        src.append(u[i])
+        dst.append(b[j])
+        i, j = link[i, j]
+    return np.array([0.0, *src[::-1]]), np.array([0.0, *dst[::-1]])
 
 
 def accent_beats(sync: SyncPlan, motion_beats) -> np.ndarray:
@@ -180,38 +198,32 @@ def accent(motion: Motion, beats, depth: float, width: float = ACCENT_WIDTH) -> 
 
 def sync_span(motion: Motion, frames: int, sync: SyncPlan, accent_depth: float = 0.0) -> Motion:
     """A motion (the model's, at `sync.scale` times the output length) played back in
-    `frames` frames, its kinematic beats moved onto the music's, then `accent`ed on them.
+    `frames` frames, its kinematic beats moved onto the beats it should hit
+    (`accent_beats`), then `accent`ed on them.
 
     A smooth warp changes the joint speed between its anchors and can flatten shallow
     speed minima, so warps of a few strengths (and the plain playback) are made and the
     one whose kinematic beats meet the music's beats best (the Beat Align Score) is kept."""
-    from ..motion.beats import motion_beat_times
-
-    best = _warped(motion, frames, sync)
-    if accent_depth > 0 and best.num_frames >= 3:
-        own = motion_beat_times(best) if sync.ratio > 1 else ()  # only a phase choice needs them
-        best = accent(best, accent_beats(sync, own), accent_depth)
-    return best
-
-
-def _warped(motion: Motion, frames: int, sync: SyncPlan) -> Motion:
     from ..motion.beats import motion_bas, motion_beat_times
     from .time_warp import time_warp
 
+    best = _resize(motion, frames)
     if motion.num_frames < 2 or frames < 2:
-        return _resize(motion, frames)
+        return best
     duration = (frames - 1) / motion.fps
     speed = duration / ((motion.num_frames - 1) / motion.fps)  # output seconds per model second
-    beats = motion_beat_times(motion) * speed
-    best = _resize(motion, frames)
+    own = motion_beat_times(motion) * speed
+    targets = accent_beats(sync, own)
     best_score = motion_bas(best, sync.beats)
     for max_stretch in MAX_STRETCHES:
-        src, dst = snap(beats, sync.beats, duration, max_stretch=max_stretch)
+        src, dst = snap(own, targets, duration, max_stretch=max_stretch)
         if len(src) > 2:  # some beat moved
             candidate = time_warp(motion, src / speed, dst, fps=motion.fps, smooth=True)
             score = motion_bas(candidate, sync.beats)
             if score > best_score:
                 best, best_score = candidate, score
+    if accent_depth > 0 and best.num_frames >= 3:
+        best = accent(best, targets, accent_depth)
     return best
 
 
