@@ -228,3 +228,20 @@ def test_a_shuffling_swing_is_lifted_and_a_high_step_left_alone():
         assert raw.joints()[mid, toe, 1].min() < 0.02
         assert Motion(20.0, trans, poses).joints()[mid, toe, 1].min() > 0.03
     assert np.array_equal(poses[:, UPPER], raw.poses[:, UPPER])
+
+
+def test_a_lock_lowers_a_foot_only_while_it_stands():
+    """Outside its lock the fade moves a joint over the floor and may lift it, never lower
+    it: a foot eased down while it still travels would skim the floor."""
+    from ude_core.post.cleanup import _offsets
+
+    column = np.zeros(30, bool)
+    column[10:20] = True
+    moving = np.stack([np.linspace(0.0, 1.5, 30), np.full(30, 0.03), np.zeros(30)], axis=1)  # 3 cm up
+    delta, weight = _offsets(column, [np.array([0.7, 0.01, 0.0])], moving, blend=5)
+    assert np.allclose(delta[10:20, 1], -0.02)  # on the floor while locked
+    assert np.all(delta[~column, 1] == 0.0)  # at its own height before and after
+    assert abs(delta[8, 0]) > 0.05 and 0 < weight[8] < 1  # the fade still holds it back over the floor
+    sunk = moving - [0.0, 0.05, 0.0]  # 2 cm under the floor: the fade lifts it out
+    delta, _ = _offsets(column, [np.array([0.7, 0.0, 0.0])], sunk, blend=5)
+    assert delta[8, 1] > 0.0 and delta[25, 1] == 0.0
