@@ -220,3 +220,12 @@ def test_cli_switch():
     assert options_from_args(parser.parse_args(["--audio", "x.wav", "--beat-accent", "0.1"])).beat_accent == 0.1
     with pytest.raises(UDEError, match="beat_accent"):
         options_from_args(parser.parse_args(["--audio", "x.wav", "--beat-accent", "2"]))
+
+
+def test_snap_takes_repeated_beats_once():
+    music = grid(120, 10.0, offset=0.25)
+    motion = np.repeat(music + 0.1, 2)
+    with np.errstate(all="raise"):  # no division by a zero-length step
+        src, dst = beatsync.snap(motion, np.repeat(music, 2), 10.0)
+    assert np.all(np.diff(src) > 0) and np.all(np.diff(dst) > 0)
+    np.testing.assert_allclose(src[1:-1] - dst[1:-1], 0.1)

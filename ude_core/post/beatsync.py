@@ -109,8 +109,8 @@ def snap(motion_beats, target_beats, duration: float, max_stretch: float = 1.5,
     beats that drift apart, or none.) Beats within `edge` seconds of either end stay:
     the ends are fixed, so that chained segments still meet.
     """
-    u = np.sort(np.asarray(motion_beats, dtype=np.float64))
-    b = np.sort(np.asarray(target_beats, dtype=np.float64))
+    u = np.unique(np.asarray(motion_beats, dtype=np.float64))  # sorted, and no step of zero length
+    b = np.unique(np.asarray(target_beats, dtype=np.float64))
     u = np.concatenate([[0.0], u[(u > edge) & (u < duration - edge)], [duration]])
     b = np.concatenate([[0.0], b[(b > edge) & (b < duration - edge)], [duration]])
     m, n = len(u) - 1, len(b) - 1  # the end anchors: u[m], b[n]
