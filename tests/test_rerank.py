@@ -50,6 +50,18 @@ def test_pick_keeps_the_draft_nearest_the_references():
     assert rerank.pick(drafts, np.zeros((0, drafts.shape[1]))) == 0  # nothing retrieved: the first
 
 
+def test_pick_weighs_what_the_references_agree_on():
+    """The references never turn but differ in height by 0.8 m: a draft that turns at
+    0.4 rad/s is further from them than one 0.2 m off the nearer one's height, though
+    plain metres and radians would say otherwise."""
+    refs = np.array([[0.0, 0.0], [0.0, 0.8]])  # (turning rate, height)
+    drafts = np.array([[0.4, 0.4], [0.0, 1.0]])
+    plain = np.linalg.norm(drafts[:, None] - refs[None], axis=-1).mean(1)
+    assert plain.argmin() == 0 and rerank.pick(drafts, refs) == 1
+    same = np.array([[0.0, 0.0], [0.0, 0.0]])  # no spread at all: the least spread keeps it finite
+    assert rerank.pick(np.array([[0.01, 0.0], [0.0, 0.3]]), same) == 0
+
+
 def test_drafts_in_the_pipeline(tmp_path, monkeypatch):
     """With retrieval, each take is one of its drafts, the one the references pick; one
     draft is the plain draw; a model without retrieval ignores the option."""

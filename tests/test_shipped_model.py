@@ -6,7 +6,7 @@ on any machine and tight enough that an untrained model (`ude init`) fails them;
 checks both. SMPL joints: 0 pelvis, 16/17 left/right shoulder, 20/21 left/right wrist;
 Y up, metres, the motion starts facing +Z.
 
-Measured on the shipped model (4 s, 12 samples of each): a walk travels 1.06-1.29 m/s
+Measured on the shipped model (4 s, 12 samples of each): a walk travels 1.06-1.37 m/s
 forwards; a right-hand wave holds the right wrist over the shoulder in 89-90 % of the
 frames and the pelvis within 0.07 m; a song moves the joints about the pelvis at
 0.37-0.94 m/s.

@@ -9,9 +9,12 @@ the one kept whose coarse movement lies nearest the retrieved clips' decoded mov
 The comparison is a short description of a motion in physical units (`describe`): travel
 velocity forward and sideways in the body's starting frame, path speed, turning rate,
 pelvis height, and for the head, wrists, knees and feet their height over the pelvis
-(mean, highest, lowest) and their speed relative to it. Metres, metres per second and
-radians per second are of like size for human motion, so the distance is the plain
-Euclidean one. Pure numpy; the pipeline does the sampling and decoding.
+(mean, highest, lowest) and their speed relative to it. The distance divides each of
+these by its spread over the drafts and the references (at least MIN_SPREAD): where the
+drafts all travel alike and differ in a turn or a head drop, the turn or the head drop
+decides (the plain Euclidean distance, in which a few centimetres of a bow weigh little
+against travel, passed 1 point fewer of the held-out prompts). Pure numpy; the pipeline
+does the sampling and decoding.
 """
 
 from __future__ import annotations
@@ -21,6 +24,7 @@ import numpy as np
 PELVIS, L_HIP, R_HIP = 0, 1, 2
 # head, wrists, knees, ankles, feet (SMPL-24 indices)
 LIMBS = (15, 20, 21, 4, 5, 7, 8, 10, 11)
+MIN_SPREAD = 0.05  # pick: the least spread a dimension is divided by (m, m/s, rad/s)
 
 
 def describe(joints: np.ndarray, fps: float) -> np.ndarray:
@@ -48,9 +52,11 @@ def describe(joints: np.ndarray, fps: float) -> np.ndarray:
 
 def pick(drafts: np.ndarray, references: np.ndarray) -> int:
     """Index of the draft (rows of `drafts`, descriptions) nearest the references' on
-    average (rows of `references`); the first draft when there is no reference."""
+    average (rows of `references`), each dimension in units of its spread over both; the
+    first draft when there is no reference."""
     drafts, references = np.atleast_2d(drafts), np.atleast_2d(references)
     if references.size == 0:
         return 0
-    d = np.linalg.norm(drafts[:, None] - references[None], axis=-1).mean(1)
+    scale = np.maximum(np.concatenate([drafts, references]).std(axis=0), MIN_SPREAD)
+    d = np.linalg.norm((drafts[:, None] - references[None]) / scale, axis=-1).mean(1)
     return int(d.argmin())
