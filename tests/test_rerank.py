@@ -99,3 +99,43 @@ def test_drafts_in_the_pipeline(tmp_path, monkeypatch):
     assert np.array_equal(a.tokens, b.tokens) and a.provenance["resolved"]["drafts"] == 1
     with pytest.raises(UDEError, match="drafts must be between 1 and 16"):
         pipe.generate(seg, Options(drafts=0))
+
+
+def test_guidance_in_the_pipeline(tmp_path, monkeypatch):
+    """The option reaches the UTT's text sampling (the model's setting when not given) and
+    the provenance; out-of-range values are a clear error."""
+    from test_utt_additions import bundle_with_additions
+    from ude_core.inference.job import Options, Segment
+    from ude_core.inference.pipeline import UDEPipeline
+    from ude_core.models.utt import UTT
+
+    pipe = UDEPipeline.load(bundle_with_additions(tmp_path / "m"))
+    seg = [Segment("text", prompt="a person bows", seconds=2.0)]
+    seen, sample = [], UTT.sample
+
+    def spy(self, *args, guidance=1.0, **kw):
+        seen.append(guidance)
+        return sample(self, *args, guidance=guidance, **kw)
+
+    monkeypatch.setattr(UTT, "sample", spy)
+    plain = pipe.generate(seg, Options(cleanup=False, samples=2, drafts=1))
+    guided = pipe.generate(seg, Options(cleanup=False, samples=2, drafts=1, guidance=3.0))
+    assert seen == [pipe.config.guidance, 3.0] and guided[0].provenance["resolved"]["guidance"] == 3.0
+    assert not all(np.array_equal(a.tokens, b.tokens) for a, b in zip(plain, guided))
+    with pytest.raises(UDEError, match="guidance must be between 0 and 10"):
+        pipe.generate(seg, Options(guidance=-1.0))
+
+
+def test_guidance_on_the_command_line():
+    import argparse
+
+    from ude_core.cli import add_generate_arguments, options_from_args
+    from ude_core.inference.job import Options
+
+    parser = argparse.ArgumentParser()
+    add_generate_arguments(parser)
+    assert options_from_args(parser.parse_args(["--text", "bow"])).guidance is None  # the model's
+    assert options_from_args(parser.parse_args(["--text", "bow", "--guidance", "1.5"])).guidance == 1.5
+    assert options_from_args(parser.parse_args(["--text", "bow"]), Options(guidance=3.0)).guidance == 3.0
+    with pytest.raises(UDEError, match="guidance must be between 0 and 10"):
+        options_from_args(parser.parse_args(["--text", "bow", "--guidance", "11"]))

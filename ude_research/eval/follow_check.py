@@ -2,7 +2,8 @@
 
     python -m ude_research.eval.follow_check [--model DIR] [--seeds 3] [--seconds 4]
         [--kinds walk bow ...] [--limit-per-kind N] [--evaluator DIR] [--data DATASET]
-        [--decoder vq|dmd] [--drafts N] [--json OUT] [--cache JOINTS.npz]
+        [--decoder vq|dmd] [--drafts N] [--guidance G] [--set held-out|dev] [--json OUT]
+        [--cache JOINTS.npz]
 
 Every prompt of `prompt_set.PROMPTS` (written apart from the training texts) is generated
 `--seeds` times: one batched call per prompt with Options(seed=0, samples=S), so the S
@@ -14,7 +15,8 @@ the same measures and reading on the real test clips of the kind, whole clips (t
 yardstick: what real motion of that kind scores). Overall: the shares pooled over samples
 and averaged over kinds, and the speed order (`speed_order_share` over stroll < walk <
 jog < run < sprint). --cache keeps the generated joints, to rescore them without
-generating again.
+generating again. `--set dev` scores the development prompts (`dev_prompts.DEV_PROMPTS`)
+instead: inference settings are chosen on those, and the held-out set reports them.
 
 The read-back is behaviour_check.run_paraphrases' reading: each content label's prototype
 is the mean evaluator embedding of its training texts, and a motion is the label whose
@@ -34,8 +36,11 @@ from pathlib import Path
 import numpy as np
 
 from ude_research.eval import metrics
+from ude_research.eval.dev_prompts import DEV_PROMPTS
 from ude_research.eval.prompt_set import (EVALUATOR_KIND, MEASURES, PROMPTS, SPEED_ORDER, UNITS,
                                           real_kind_matches, root_speed, speed_order_share)
+
+PROMPT_SETS = {"held-out": PROMPTS, "dev": DEV_PROMPTS}
 
 DEFAULT_EVALUATOR = Path(__file__).resolve().parents[2] / "assets" / "evaluator"
 
@@ -44,13 +49,13 @@ def _say(msg: str) -> None:
     print(f"[follow_check] {msg}", file=sys.stderr, flush=True)
 
 
-def select_prompts(kinds=None, limit: int | None = None) -> dict[str, tuple[str, ...]]:
+def select_prompts(kinds=None, limit: int | None = None, prompts=PROMPTS) -> dict[str, tuple[str, ...]]:
     """The prompts of `kinds` (default: all), at most `limit` per kind (the first ones)."""
-    kinds = list(kinds or PROMPTS)
-    unknown = [k for k in kinds if k not in PROMPTS]
+    kinds = list(kinds or prompts)
+    unknown = [k for k in kinds if k not in prompts]
     if unknown:
-        raise SystemExit(f"follow_check: unknown kinds {unknown}; known: {', '.join(PROMPTS)}")
-    return {k: PROMPTS[k][:limit] if limit else PROMPTS[k] for k in kinds}
+        raise SystemExit(f"follow_check: unknown kinds {unknown}; known: {', '.join(prompts)}")
+    return {k: prompts[k][:limit] if limit else prompts[k] for k in kinds}
 
 
 def generate(pipe, prompts: dict, samples: int, seconds: float, options: dict) -> list[dict]:
@@ -105,12 +110,12 @@ def load_rows(path, meta: dict) -> dict:
 
 
 def cached_generate(model, prompts: dict, samples: int, seconds: float, decoder: str, cache=None,
-                    drafts: int | None = None):
+                    drafts: int | None = None, guidance: float | None = None):
     """generate's rows, reading those the cache holds and generating only the others; the
     cache then holds what it held plus the new rows. Returns (rows, prompts generated)."""
     meta = {"model": model_stamp(model), "seconds": seconds, "decoder": decoder, "samples": samples}
-    if drafts is not None:
-        meta["drafts"] = drafts
+    settings = {k: v for k, v in (("drafts", drafts), ("guidance", guidance)) if v is not None}
+    meta.update(settings)
     have = load_rows(cache, meta) if cache else {}
     need = {k: tuple(p for p in ps if any((k, p, s) not in have for s in range(samples)))
             for k, ps in prompts.items()}
@@ -118,7 +123,7 @@ def cached_generate(model, prompts: dict, samples: int, seconds: float, decoder:
     if need:
         from ude_core.inference.pipeline import UDEPipeline
 
-        new = generate(UDEPipeline.load(model), need, samples, seconds, {"decoder": decoder, "drafts": drafts})
+        new = generate(UDEPipeline.load(model), need, samples, seconds, {"decoder": decoder, **settings})
         have.update({(r["kind"], r["prompt"], r["sample"]): r for r in new})
         if cache:
             save_rows(cache, list(have.values()), meta)
@@ -291,12 +296,13 @@ def table(result: dict) -> str:
 
 
 def run(model=None, seeds: int = 3, seconds: float = 4.0, kinds=None, limit: int | None = None,
-        evaluator=None, data=None, decoder: str = "vq", cache=None, drafts: int | None = None) -> dict:
+        evaluator=None, data=None, decoder: str = "vq", cache=None, drafts: int | None = None,
+        guidance: float | None = None, prompt_set: str = "held-out") -> dict:
     t0 = time.monotonic()
-    prompts = select_prompts(kinds, limit)
+    prompts = select_prompts(kinds, limit, PROMPT_SETS[prompt_set])
     notes = [f"samples per prompt are draws 0..{seeds - 1} of one batched call with seed 0"]
     t1 = time.monotonic()
-    rows, generated = cached_generate(model, prompts, seeds, seconds, decoder, cache, drafts)
+    rows, generated = cached_generate(model, prompts, seeds, seconds, decoder, cache, drafts, guidance)
     if cache and generated < sum(len(p) for p in prompts.values()):
         notes.append(f"{sum(len(p) for p in prompts.values()) - generated} prompts' motions read from {cache}")
     gen_s = time.monotonic() - t1
@@ -317,7 +323,8 @@ def run(model=None, seeds: int = 3, seconds: float = 4.0, kinds=None, limit: int
                      "training texts) and no real test clips")
     per_kind = summarise(rows, prompts)
     result = {"model": str(model or "built-in"), "seconds": seconds, "samples_per_prompt": seeds,
-              "decoder": decoder, "drafts": drafts, "prompts": sum(len(p) for p in prompts.values()),
+              "decoder": decoder, "drafts": drafts, "guidance": guidance, "prompt_set": prompt_set,
+              "prompts": sum(len(p) for p in prompts.values()),
               "kinds": per_kind, "overall": overall(rows, per_kind), "speed_order": speed_order(rows)}
     if ds is not None:
         # short commands ("walk", "run!") can coincide with a training text; the headline
@@ -357,6 +364,9 @@ def main(argv=None) -> int:
     p.add_argument("--data", help="dataset folder: the read-back's prototypes and the real test clips")
     p.add_argument("--decoder", choices=("vq", "dmd"), default="vq")
     p.add_argument("--drafts", type=int, help="drafts per sample, the best kept (default: the model's)")
+    p.add_argument("--guidance", type=float, help="retrieval guidance (default: the model's)")
+    p.add_argument("--set", choices=tuple(PROMPT_SETS), default="held-out", dest="prompt_set",
+                   help="the held-out prompts (the report) or the development ones (for choosing settings)")
     p.add_argument("--json", help="write the result (with every sample's row) here")
     p.add_argument("--cache", help="npz of generated joints: the prompts it holds with these settings "
                                    "are read, not generated (to rescore); new ones are added to it")
@@ -364,7 +374,7 @@ def main(argv=None) -> int:
     if not 1 <= a.seeds <= 64:
         raise SystemExit("follow_check: --seeds must be between 1 and 64")
     result = run(a.model, a.seeds, a.seconds, a.kinds, a.limit_per_kind, a.evaluator, a.data, a.decoder, a.cache,
-                 a.drafts)
+                 a.drafts, a.guidance, a.prompt_set)
     from ude_research.eval.evaluate import report
 
     return report(result, table(result), a.json)
