@@ -127,6 +127,18 @@ def test_counts_and_no_duplicates():
     assert set(ps.SPEED_ORDER) <= set(ps.PROMPTS)
 
 
+def test_the_dev_set_covers_every_kind_in_other_words():
+    from ude_research.eval.dev_prompts import DEV_PROMPTS
+
+    assert set(DEV_PROMPTS) == set(ps.PROMPTS)
+    assert min(len(v) for v in DEV_PROMPTS.values()) >= 5
+    norm = lambda p: " ".join(p.lower().split())  # noqa: E731
+    dev = [norm(p) for v in DEV_PROMPTS.values() for p in v]
+    held_out = {norm(p) for v in ps.PROMPTS.values() for p in v}
+    assert len(dev) == len(set(dev)) and not set(dev) & held_out
+    assert select_prompts(["bow"], 2, DEV_PROMPTS) == {"bow": DEV_PROMPTS["bow"][:2]}
+
+
 def test_joint_indices_match_the_skeleton():
     for name, idx in (("Pelvis", ps.PELVIS), ("L_Hip", ps.L_HIP), ("R_Hip", ps.R_HIP), ("Head", ps.HEAD),
                       ("L_Ankle", ps.L_ANKLE), ("R_Ankle", ps.R_ANKLE), ("L_Foot", ps.L_FOOT),

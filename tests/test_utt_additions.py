@@ -74,30 +74,6 @@ def test_cached_sampling_equals_recomputation_with_every_addition():
     assert not torch.allclose(model(glob, seq, mask, outs[0], **kw), model(glob, seq, mask, outs[0], **quiet))
 
 
-def test_retrieval_guidance_extrapolates_from_the_draws_without_the_clips():
-    model = utt(retrieval=2, retrieval_tokens=5)
-    glob, seq, mask = condition()
-    ret, z = retrieved(), torch.zeros(2, 8)
-    prefix = torch.randint(0, K, (2, 3), generator=torch.Generator().manual_seed(6))
-
-    def draw(guidance=1.0, clips=ret, temperature=1.0, cache=True):
-        return model.sample(glob, seq, mask, 10, prefix=prefix, z=z, retrieved=clips, guidance=guidance,
-                            temperature=temperature, use_cache=cache, generator=torch.Generator().manual_seed(7))
-
-    # 0: as if no clip were retrieved; 1: as trained; no clips: guidance changes nothing
-    assert torch.equal(draw(0.0), draw(clips=(ret[0], torch.zeros_like(ret[1]))))
-    assert torch.equal(draw(2.0, clips=None), draw(clips=None))
-    assert torch.equal(draw(3.0)[:, :3], prefix) and torch.equal(draw(3.0), draw(3.0, cache=False))
-    # greedy: each token is the argmax of without + g * (with - without), fed back to both rows
-    tokens = draw(3.0, temperature=0)
-    hist = tokens[:, 3:]
-    full = torch.cat([prefix, hist], 1)
-    with_clips = model(glob, seq, mask, full, z=z, retrieved=ret)[:, 3:]
-    without = model(glob, seq, mask, full, z=z, retrieved=(ret[0], torch.zeros_like(ret[1])))[:, 3:]
-    assert torch.equal((without + 3.0 * (with_clips - without)).argmax(-1), hist)
-    assert not torch.equal(tokens, draw(1.0, temperature=0))  # and it is not the plain draw
-
-
 def test_beat_slots_phase_interval_and_flags():
     per, period = 12, 30  # 120 BPM at 60 fps
     column = torch.zeros(1, 480)

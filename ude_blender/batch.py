@@ -5,8 +5,8 @@
     python -m ude_blender.batch --job jobs.toml --shard 0/4     # the first of four farm nodes
 
 The generation options are those of `ude generate` (--text/--seconds, --audio/--start/--end,
---job, --seed, --samples, --decoder, --steps, --temperature, --top-k, --top-p, --drafts, --guidance,
---model, --text-weights); or --motion FILE puts a motion file (.npz, humanoid .bvh) onto the rig
+--job, --seed, --samples, --decoder, --steps, --temperature, --top-k, --top-p, --drafts, --model,
+--text-weights); or --motion FILE puts a motion file (.npz, humanoid .bvh) onto the rig
 instead, retargeted the same way (--no-cleanup: its feet as they are). Add-on options:
 --rig smpl|FILE.blend[:OBJECT], --out FILE.blend, --export FILE.fbx|.glb|.gltf|.bvh,
 --render FILE.mp4 (Workbench: renders without a GPU), --fps, --in-place, --nla, --body.

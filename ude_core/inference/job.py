@@ -38,7 +38,7 @@ from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
 from ..errors import UDEError, unknown_keys
-from ..models.config import MAX_DRAFTS, MAX_GUIDANCE
+from ..models.config import MAX_DRAFTS
 
 MAX_SECONDS = 30 * 60.0  # longer than any song we expect; beyond this is surely a typo
 MAX_JOB_BYTES = 1 << 20
@@ -110,7 +110,6 @@ class Options:
     prompt_weight: float = 1.0  # a music segment's prompt: 0 ignores it, 1 as trained, more insists
     beat_joins: bool = True  # a text segment next to music ends or starts on a beat of it (inference/chain.py)
     drafts: int | None = None  # text: drafts per take, the one moving most like the retrieved clips kept; None: the model's
-    guidance: float | None = None  # text: how hard the retrieved clips steer (1: as trained); None: the model's
 
     def validate(self) -> "Options":
         if self.decoder not in ("vq", "dmd"):
@@ -129,8 +128,6 @@ class Options:
             raise UDEError(f"top_p must be in (0, 1], got {self.top_p}")
         if self.drafts is not None and not 1 <= self.drafts <= MAX_DRAFTS:
             raise UDEError(f"drafts must be between 1 and {MAX_DRAFTS}, got {self.drafts}")
-        if self.guidance is not None and not (math.isfinite(self.guidance) and 0 <= self.guidance <= MAX_GUIDANCE):
-            raise UDEError(f"guidance must be between 0 and {MAX_GUIDANCE}, got {self.guidance}")
         if self.audio_hop is not None and not 1 <= self.audio_hop <= 40:
             raise UDEError(f"audio_hop must be between 1 and 40 tokens, got {self.audio_hop}")
         if not (math.isfinite(self.beat_accent) and 0 <= self.beat_accent <= MAX_BEAT_ACCENT):

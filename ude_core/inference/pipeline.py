@@ -199,9 +199,6 @@ class UDEPipeline:
         """Drafts per take: the options', else the model's; one without retrieval (nothing to compare with)."""
         return (self.config.drafts if o.drafts is None else o.drafts) if self.retrieval is not None else 1
 
-    def _guidance(self, o: Options) -> float:
-        return self.config.guidance if o.guidance is None else o.guidance
-
     def _text_tokens(self, seg: Segment, n: int, prefix, ctx: _Context, batch: int):
         """n tokens for a text segment, each take the best of the options' drafts (rerank.py)
         where the model retrieves clips."""
@@ -251,7 +248,7 @@ class UDEPipeline:
             step = min(n - done, block - tail.shape[1])
             with torch.inference_mode():
                 out = utt.sample(glob, seq, mask, step, prefix=tail, z=z, use_cache=not self.recompute,
-                                 guidance=self._guidance(ctx.options), **self._sample_kw(ctx), **cond_kw)
+                                 **self._sample_kw(ctx), **cond_kw)
             new.append(out[:, tail.shape[1]:])
             done += step
             tail = out[:, -context:]
@@ -552,7 +549,7 @@ class UDEPipeline:
     def _provenance(self, plans, options: Options, take: int, regenerated: int | None = None) -> dict:
         resolved = {"top_k": self.config.top_k if options.top_k is None else options.top_k,
                     "audio_hop": options.audio_hop or self.config.audio_hop,
-                    "drafts": self._drafts(options), "guidance": self._guidance(options)}
+                    "drafts": self._drafts(options)}
         if options.decoder == "dmd":
             resolved["steps"] = options.steps or self.config.dmd.sample_steps
         return provenance_record(self.model_info, plans, options, take, fps=self.config.fps,

@@ -31,7 +31,6 @@ from dataclasses import dataclass, field
 from ..errors import UDEError, unknown_keys
 
 MAX_DRAFTS = 16  # each draft is sampled, so the UTT's time grows with them
-MAX_GUIDANCE = 10.0  # retrieval guidance: beyond a few the logits' extrapolation leaves what was trained
 
 
 @dataclass
@@ -134,9 +133,6 @@ class UDEConfig:
     # Text segments: drafts drawn per take, the one moving most like the retrieved clips kept
     # (inference/rerank.py); 1 draws one. Needs utt.retrieval.
     drafts: int = 1
-    # Text segments: how hard the retrieved clips steer each token (UTT.sample's guidance;
-    # 1: as trained). Needs utt.retrieval; each step then runs the batch twice.
-    guidance: float = 1.0
     audio_dim: int = 438
     audio_fps: int = 60
     vq: VQConfig = field(default_factory=VQConfig)
@@ -197,7 +193,6 @@ class UDEConfig:
         need(1 <= self.audio_hop <= self.window_tokens, "audio_hop must be between 1 and a window of tokens")
         need(20 <= self.beat_sync_bpm <= 300, "beat_sync_bpm must be between 20 and 300")
         need(1 <= self.drafts <= MAX_DRAFTS, f"drafts must be between 1 and {MAX_DRAFTS}, got {self.drafts}")
-        need(0 <= self.guidance <= MAX_GUIDANCE, f"guidance must be between 0 and {MAX_GUIDANCE}, got {self.guidance}")
         need(0 <= self.top_k <= self.vq.codebook_size,
              f"top_k must be between 0 (off) and the codebook size {self.vq.codebook_size}, got {self.top_k}")
         need(self.dmd.schedule in ("linear", "cosine"), f"unknown diffusion schedule {self.dmd.schedule!r}")

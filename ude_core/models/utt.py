@@ -346,13 +346,11 @@ class UTT(nn.Module):
     @torch.no_grad()
     def sample(self, glob, seq, seq_mask, num_tokens: int, prefix=None, temperature: float = 1.0,
                top_k: int | None = None, top_p: float | None = None, generator=None, z=None,
-               use_cache: bool = True, slots=None, guidance: float = 1.0, **cond_kw) -> torch.Tensor:
+               use_cache: bool = True, slots=None, **cond_kw) -> torch.Tensor:
         """Tokens (B, P + num_tokens): the prefix (B, P), kept as given, then new tokens.
         z=None draws z ~ U(-noise_scale, noise_scale) from `generator` (the demo's recipe);
         pass zeros for the deterministic variant. cond_kw: retrieved, prompt, prompt_weight
-        as `condition`. guidance: with retrieved clips, each step's logits are those without
-        them plus `guidance` times the difference they make (1: as trained, more follows the
-        clips harder); training drops the clips from some windows, which teaches both."""
+        as `condition`."""
         b, device = glob.shape[0], glob.device
         prefix = self._check_prefix(prefix, b, device, num_tokens)
         if num_tokens == 0:
@@ -362,42 +360,18 @@ class UTT(nn.Module):
         try:
             if z is None:
                 z = self.draw_noise(b, generator, device)
+            cond, cond_mask = self.condition(glob, seq, seq_mask, z, **cond_kw)
+            ids = torch.cat([self._start(b, device), prefix], dim=1)
             pick = lambda logits: sample_logits(logits, temperature, top_k, top_p, generator)  # noqa: E731
-            retrieved = cond_kw.get("retrieved")
-            if guidance != 1.0 and retrieved is not None and self.cfg.retrieval:
-                # the batch twice: with the clips, then with them masked out; one draw feeds both
-                tokens, rmask = retrieved
-                glob, seq, z, prefix = (torch.cat([t, t]) for t in (glob, seq, z, prefix))
-                seq_mask = None if seq_mask is None else torch.cat([seq_mask, seq_mask])
-                cond_kw = {**cond_kw, "retrieved": (torch.cat([tokens, tokens]),
-                                                    torch.cat([rmask, torch.zeros_like(rmask)]))}
-                if isinstance(cond_kw.get("prompt_weight"), torch.Tensor):
-                    cond_kw["prompt_weight"] = torch.cat([cond_kw["prompt_weight"]] * 2)
-                if cond_kw.get("prompt") is not None:
-                    cond_kw["prompt"] = torch.cat([cond_kw["prompt"]] * 2)
-                slots = None if slots is None else torch.cat([slots, slots])
-                plain = pick
-
-                def pick(logits):
-                    with_clips, without = logits.float().chunk(2)
-                    return plain(without + guidance * (with_clips - without)).repeat(2)
-
-                return self._sample(glob, seq, seq_mask, z, num_tokens, prefix, pick, use_cache, slots,
-                                    cond_kw)[:b]
-            return self._sample(glob, seq, seq_mask, z, num_tokens, prefix, pick, use_cache, slots, cond_kw)
+            if not use_cache:
+                for _ in range(num_tokens):
+                    h, _ = self._hidden(cond, cond_mask, ids, slots)
+                    ids = torch.cat([ids, pick(self.head(h[:, -1]))[:, None]], dim=1)
+                return ids[:, 1:]
+            h, caches = self._hidden(cond, cond_mask, ids, slots)  # prefill condition + start + prefix
+            return self._draw(h, caches, cond_mask, ids, num_tokens, pick, slots)
         finally:
             self.train(was_training)
-
-    def _sample(self, glob, seq, seq_mask, z, num_tokens, prefix, pick, use_cache, slots, cond_kw):
-        cond, cond_mask = self.condition(glob, seq, seq_mask, z, **cond_kw)
-        ids = torch.cat([self._start(glob.shape[0], glob.device), prefix], dim=1)
-        if not use_cache:
-            for _ in range(num_tokens):
-                h, _ = self._hidden(cond, cond_mask, ids, slots)
-                ids = torch.cat([ids, pick(self.head(h[:, -1]))[:, None]], dim=1)
-            return ids[:, 1:]
-        h, caches = self._hidden(cond, cond_mask, ids, slots)  # prefill condition + start + prefix
-        return self._draw(h, caches, cond_mask, ids, num_tokens, pick, slots)
 
     @torch.no_grad()
     def sample_after(self, caches, cond_mask, num_tokens: int, prefix=None, temperature: float = 1.0,

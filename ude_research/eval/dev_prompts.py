@@ -1,6 +1,6 @@
 """A development prompt set: the kinds of `prompt_set.PROMPTS`, other wordings.
 
-Inference settings (drafts, guidance, sampling cut-offs) are chosen on these prompts, so
+Inference settings (drafts, the draft pick, sampling cut-offs) are chosen on these prompts, so
 that the held-out set stays a test of what was never tuned on. Written apart from both
 the training texts and the held-out prompts, in the same registers (bare commands,
 third-person sentences, body-part wording, typos); `follow_check --set dev` scores them

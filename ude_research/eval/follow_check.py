@@ -2,8 +2,7 @@
 
     python -m ude_research.eval.follow_check [--model DIR] [--seeds 3] [--seconds 4]
         [--kinds walk bow ...] [--limit-per-kind N] [--evaluator DIR] [--data DATASET]
-        [--decoder vq|dmd] [--drafts N] [--guidance G] [--set held-out|dev] [--json OUT]
-        [--cache JOINTS.npz]
+        [--decoder vq|dmd] [--drafts N] [--set held-out|dev] [--json OUT] [--cache JOINTS.npz]
 
 Every prompt of `prompt_set.PROMPTS` (written apart from the training texts) is generated
 `--seeds` times: one batched call per prompt with Options(seed=0, samples=S), so the S
@@ -110,12 +109,12 @@ def load_rows(path, meta: dict) -> dict:
 
 
 def cached_generate(model, prompts: dict, samples: int, seconds: float, decoder: str, cache=None,
-                    drafts: int | None = None, guidance: float | None = None):
+                    drafts: int | None = None):
     """generate's rows, reading those the cache holds and generating only the others; the
     cache then holds what it held plus the new rows. Returns (rows, prompts generated)."""
     meta = {"model": model_stamp(model), "seconds": seconds, "decoder": decoder, "samples": samples}
-    settings = {k: v for k, v in (("drafts", drafts), ("guidance", guidance)) if v is not None}
-    meta.update(settings)
+    if drafts is not None:
+        meta["drafts"] = drafts
     have = load_rows(cache, meta) if cache else {}
     need = {k: tuple(p for p in ps if any((k, p, s) not in have for s in range(samples)))
             for k, ps in prompts.items()}
@@ -123,7 +122,7 @@ def cached_generate(model, prompts: dict, samples: int, seconds: float, decoder:
     if need:
         from ude_core.inference.pipeline import UDEPipeline
 
-        new = generate(UDEPipeline.load(model), need, samples, seconds, {"decoder": decoder, **settings})
+        new = generate(UDEPipeline.load(model), need, samples, seconds, {"decoder": decoder, "drafts": drafts})
         have.update({(r["kind"], r["prompt"], r["sample"]): r for r in new})
         if cache:
             save_rows(cache, list(have.values()), meta)
@@ -297,12 +296,12 @@ def table(result: dict) -> str:
 
 def run(model=None, seeds: int = 3, seconds: float = 4.0, kinds=None, limit: int | None = None,
         evaluator=None, data=None, decoder: str = "vq", cache=None, drafts: int | None = None,
-        guidance: float | None = None, prompt_set: str = "held-out") -> dict:
+        prompt_set: str = "held-out") -> dict:
     t0 = time.monotonic()
     prompts = select_prompts(kinds, limit, PROMPT_SETS[prompt_set])
     notes = [f"samples per prompt are draws 0..{seeds - 1} of one batched call with seed 0"]
     t1 = time.monotonic()
-    rows, generated = cached_generate(model, prompts, seeds, seconds, decoder, cache, drafts, guidance)
+    rows, generated = cached_generate(model, prompts, seeds, seconds, decoder, cache, drafts)
     if cache and generated < sum(len(p) for p in prompts.values()):
         notes.append(f"{sum(len(p) for p in prompts.values()) - generated} prompts' motions read from {cache}")
     gen_s = time.monotonic() - t1
@@ -323,7 +322,7 @@ def run(model=None, seeds: int = 3, seconds: float = 4.0, kinds=None, limit: int
                      "training texts) and no real test clips")
     per_kind = summarise(rows, prompts)
     result = {"model": str(model or "built-in"), "seconds": seconds, "samples_per_prompt": seeds,
-              "decoder": decoder, "drafts": drafts, "guidance": guidance, "prompt_set": prompt_set,
+              "decoder": decoder, "drafts": drafts, "prompt_set": prompt_set,
               "prompts": sum(len(p) for p in prompts.values()),
               "kinds": per_kind, "overall": overall(rows, per_kind), "speed_order": speed_order(rows)}
     if ds is not None:
@@ -364,7 +363,6 @@ def main(argv=None) -> int:
     p.add_argument("--data", help="dataset folder: the read-back's prototypes and the real test clips")
     p.add_argument("--decoder", choices=("vq", "dmd"), default="vq")
     p.add_argument("--drafts", type=int, help="drafts per sample, the best kept (default: the model's)")
-    p.add_argument("--guidance", type=float, help="retrieval guidance (default: the model's)")
     p.add_argument("--set", choices=tuple(PROMPT_SETS), default="held-out", dest="prompt_set",
                    help="the held-out prompts (the report) or the development ones (for choosing settings)")
     p.add_argument("--json", help="write the result (with every sample's row) here")
@@ -374,7 +372,7 @@ def main(argv=None) -> int:
     if not 1 <= a.seeds <= 64:
         raise SystemExit("follow_check: --seeds must be between 1 and 64")
     result = run(a.model, a.seeds, a.seconds, a.kinds, a.limit_per_kind, a.evaluator, a.data, a.decoder, a.cache,
-                 a.drafts, a.guidance, a.prompt_set)
+                 a.drafts, a.prompt_set)
     from ude_research.eval.evaluate import report
 
     return report(result, table(result), a.json)
