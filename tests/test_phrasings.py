@@ -181,3 +181,17 @@ def test_unknown_labels_raise():
         P.natural_texts("walk", "sleepy", None, rng)
     with pytest.raises(UDEError):
         P.natural_texts("kick", "normal", "up", rng)
+
+
+def test_music_pair_texts_name_the_music_and_give_dances_moods():
+    from ude_research.data.texts import MUSIC_PHRASES, music_pair_texts
+
+    own = ["a person walks", "someone walks forward", "walking ahead", "he strolls", "a man walks"]
+    walk = music_pair_texts(own, False, "walk_music0")
+    assert walk[:5] == own and len(walk) == 9
+    assert all(any(t.endswith(" " + p) for p in MUSIC_PHRASES) for t in walk[5:])
+    assert music_pair_texts(own, False, "walk_music0") == walk  # seeded by the key
+    dance = music_pair_texts(["a person dances"], True, "dance_music3")
+    assert len(dance) > 2 and all(t.strip() for t in dance)
+    avoid = frozenset(" ".join(t.lower().strip(" .!?").split()) for t in walk[5:])
+    assert music_pair_texts(own, False, "walk_music0", avoid) == own

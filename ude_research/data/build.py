@@ -40,7 +40,8 @@ from ude_research.data.dataset import is_dance
 from ude_research.data.describe import add_texts_parser, clip_rng, describe_clip, mirrored_texts
 from ude_research.data.sources import BANDAI_LICENCE, CMU_LICENCE, SourceClip, list_clips, locate_sources
 from ude_research.data.splits import FRACTIONS, assign_splits, read_existing_splits, stratum
-from ude_research.data.texts import CMU_TEMPLATES, HELD_OUT_CMU, HELD_OUT_TEMPLATES, TEMPLATES, split_texts
+from ude_research.data.texts import (CMU_TEMPLATES, HELD_OUT_CMU, HELD_OUT_TEMPLATES, TEMPLATES, music_pair_texts,
+                                     split_texts)
 
 
 @dataclass
@@ -55,6 +56,7 @@ class BuildConfig:
     music_tempos: int = 8  # pairings per dance clip (and per mirror)
     music_rhythmic: int = 700  # rhythmic clips (walks, runs) paired once each, at most
     music_spread: float = 0.3  # tempo up to +-30 % off the motion's own (music_pairs.pair_with_music)
+    music_texts: bool = False  # pairings also described with the music named and dances in moods (texts.music_pair_texts)
     frame_repr: str = "rot6d"
 
 
@@ -77,6 +79,16 @@ def _pool_map(fn, items, workers):
         except BrokenProcessPool:
             raise UDEError("a worker process of the build died (a crash in a native library; run again, "
                            "or with --workers 1 to see it)") from None
+
+
+def _evaluation_prompts() -> frozenset[str]:
+    """The prompts of the checks, normalised: generated descriptions never take one."""
+    from ude_research.eval.dev_prompts import DEV_PROMPTS
+    from ude_research.eval.music_check import PROMPTS as MUSIC_PROMPTS
+    from ude_research.eval.prompt_set import PROMPTS
+
+    every = [*MUSIC_PROMPTS, *(p for v in (*PROMPTS.values(), *DEV_PROMPTS.values()) for p in v)]
+    return frozenset(" ".join(p.lower().strip(" .!?").split()) for p in every)
 
 
 def _pair_worker(args):
@@ -219,6 +231,7 @@ def _build(cfg, out, specs, notes, t_start, log):
         args = [(f"{n}_music{v}", m, (cfg.seed * 1_000_003 + zlib.crc32(f"{n}/{v}".encode())) % 2 ** 31,
                  cfg.music_spread) for n, m, v, _ in jobs]
         audio_offset = 0
+        avoid = _evaluation_prompts() if cfg.music_texts else frozenset()
         stats = {"before": [], "uniform": [], "after": [], "tracked": []}
         by_kind = {"dance": [], "rhythmic": []}
         warp_kinds = {}
@@ -236,7 +249,8 @@ def _build(cfg, out, specs, notes, t_start, log):
                                                bas_after_tracked=round(pair.bas_after_tracked, 4),
                                                natural_bpm=round(pair.natural_bpm, 2), ratio=pair.ratio),
                         paired_from=base.name)
-            clips.append(Clip(pname, base.source, base.split, list(base.texts), offset, len(feats),
+            texts = music_pair_texts(base.texts, is_dance(base), pname, avoid) if cfg.music_texts else list(base.texts)
+            clips.append(Clip(pname, base.source, base.split, texts, offset, len(feats),
                               audio_start=audio_offset, bpm=float(pair.music.bpm), tags=tags))
             rows.append(feats)
             audio_rows.append(pair.audio)
@@ -378,6 +392,8 @@ def add_data_parser(subparsers) -> None:
                    help="walk/run clips paired with music once each, at most (default 700)")
     b.add_argument("--music-spread", type=float, default=0.3,
                    help="how far a paired tempo may lie from the motion's own, as a fraction (default 0.3)")
+    b.add_argument("--music-texts", action="store_true",
+                   help="describe each pairing also with the music named, and dances in moods")
     b.add_argument("--no-music", action="store_true", help="skip the music pairing")
     b.set_defaults(func=cmd_data_build)
     add_texts_parser(sub)
@@ -394,7 +410,8 @@ def cmd_data_build(a) -> int:
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     cfg = BuildConfig(Path(a.source), out, Path(a.scratch) if a.scratch else None, a.limit, a.seed,
-                      a.workers, not a.no_music, a.music_tempos, a.music_rhythmic, a.music_spread)
+                      a.workers, not a.no_music, a.music_tempos, a.music_rhythmic, a.music_spread,
+                      music_texts=a.music_texts)
 
     def log(msg):
         print(msg, flush=True)

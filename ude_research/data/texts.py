@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import re
+import zlib
 from dataclasses import dataclass
 
 import numpy as np
@@ -335,3 +336,29 @@ def split_texts(by_template: dict[str, str], split: str) -> tuple[list[str], lis
     seen = list(dict.fromkeys(t for k, t in by_template.items() if k not in held))
     unseen = list(dict.fromkeys(t for k, t in by_template.items() if k in held and t not in seen))
     return (seen, []) if split == "train" else (seen + unseen, unseen)
+
+
+# --- descriptions of a music pairing -----------------------------------------------------
+
+MUSIC_MOODS = ("happy", "sad", "angry", "proud", "not-confident", "masculine", "feminine", "childish", "old",
+               "tired", "active", "giant", "chimpira")
+MUSIC_PHRASES = ("to the beat", "to the music", "in time with the music", "to the rhythm", "on the beat",
+                 "to the song")
+
+
+def music_pair_texts(texts: list[str], dance: bool, key: str, avoid=frozenset()) -> list[str]:
+    """A music pairing's descriptions: its clip's own, four of them with the music named
+    ("walks along, to the beat"), and for a dance six more in a mood ("dances happily"),
+    since the clips that carry style words are nearly all walks and runs. Without these a
+    prompt's style word or its "to the beat" decides what the music makes (a happy person
+    walks), not its verb. `key` seeds the choice; texts in `avoid` (lower case, single
+    spaces, no end punctuation: evaluation prompts) are never added."""
+    from ude_research.data.phrasings import natural_texts
+
+    rng = np.random.default_rng(zlib.crc32(key.encode()))
+    extra = [f"{t.rstrip(' .!?')} {MUSIC_PHRASES[int(rng.integers(len(MUSIC_PHRASES)))]}"
+             for t in rng.permutation(texts)[:4]]
+    if dance:
+        extra += natural_texts("dance-short", MUSIC_MOODS[int(rng.integers(len(MUSIC_MOODS)))], None, rng, n=6)
+    norm = lambda t: " ".join(t.lower().strip(" .!?").split())  # noqa: E731
+    return list(dict.fromkeys(list(texts) + [t for t in extra if norm(t) not in avoid]))
