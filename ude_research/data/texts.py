@@ -348,7 +348,7 @@ MUSIC_PHRASES = ("to the beat", "to the music", "in time with the music", "to th
 
 def music_pair_texts(texts: list[str], dance: bool, key: str, avoid=frozenset()) -> list[str]:
     """A music pairing's descriptions: its clip's own, four of them with the music named
-    ("walks along, to the beat"), and for a dance six more in a mood ("dances happily"),
+    ("a person walks to the music"), and for a dance six more in a mood ("dances happily"),
     since the clips that carry style words are nearly all walks and runs. Without these a
     prompt's style word or its "to the beat" decides what the music makes (a happy person
     walks), not its verb. `key` seeds the choice; texts in `avoid` (lower case, single
