@@ -184,7 +184,7 @@ def test_unknown_labels_raise():
 
 
 def test_music_pair_texts_name_the_music_and_give_dances_moods():
-    from ude_research.data.texts import MUSIC_PHRASES, music_pair_texts
+    from ude_research.data.texts import MUSIC_PHRASES, music_pair_texts, text_key
 
     own = ["a person walks", "someone walks forward", "walking ahead", "he strolls", "a man walks"]
     walk = music_pair_texts(own, False, "walk_music0")
@@ -192,6 +192,7 @@ def test_music_pair_texts_name_the_music_and_give_dances_moods():
     assert all(any(t.endswith(" " + p) for p in MUSIC_PHRASES) for t in walk[5:])
     assert music_pair_texts(own, False, "walk_music0") == walk  # seeded by the key
     dance = music_pair_texts(["a person dances"], True, "dance_music3")
-    assert len(dance) > 2 and all(t.strip() for t in dance)
-    avoid = frozenset(" ".join(t.lower().strip(" .!?").split()) for t in walk[5:])
+    assert dance[0] == "a person dances" and len(dance) >= 6 and all(t.strip() for t in dance)
+    assert len(music_pair_texts(["a person dances"], False, "dance_music3")) == 2  # no moods
+    avoid = frozenset(text_key(t) for t in walk[5:])
     assert music_pair_texts(own, False, "walk_music0", avoid) == own

@@ -41,7 +41,7 @@ from ude_research.data.describe import add_texts_parser, clip_rng, describe_clip
 from ude_research.data.sources import BANDAI_LICENCE, CMU_LICENCE, SourceClip, list_clips, locate_sources
 from ude_research.data.splits import FRACTIONS, assign_splits, read_existing_splits, stratum
 from ude_research.data.texts import (CMU_TEMPLATES, HELD_OUT_CMU, HELD_OUT_TEMPLATES, TEMPLATES, music_pair_texts,
-                                     split_texts)
+                                     split_texts, text_key)
 
 
 @dataclass
@@ -88,7 +88,7 @@ def _evaluation_prompts() -> frozenset[str]:
     from ude_research.eval.prompt_set import PROMPTS
 
     every = [*MUSIC_PROMPTS, *(p for v in (*PROMPTS.values(), *DEV_PROMPTS.values()) for p in v)]
-    return frozenset(" ".join(p.lower().strip(" .!?").split()) for p in every)
+    return frozenset(text_key(p) for p in every)
 
 
 def _pair_worker(args):

@@ -346,13 +346,18 @@ MUSIC_PHRASES = ("to the beat", "to the music", "in time with the music", "to th
                  "to the song")
 
 
+def text_key(text: str) -> str:
+    """A text as compared with others: lower case, single spaces, no end punctuation."""
+    return " ".join(text.lower().strip(" .!?").split())
+
+
 def music_pair_texts(texts: list[str], dance: bool, key: str, avoid=frozenset()) -> list[str]:
     """A music pairing's descriptions: its clip's own, four of them with the music named
     ("a person walks to the music"), and for a dance six more in a mood ("dances happily"),
     since the clips that carry style words are nearly all walks and runs. Without these a
     prompt's style word or its "to the beat" decides what the music makes (a happy person
-    walks), not its verb. `key` seeds the choice; texts in `avoid` (lower case, single
-    spaces, no end punctuation: evaluation prompts) are never added."""
+    walks), not its verb. `key` seeds the choice; texts whose `text_key` is in `avoid`
+    (evaluation prompts) are never added."""
     from ude_research.data.phrasings import natural_texts
 
     rng = np.random.default_rng(zlib.crc32(key.encode()))
@@ -360,5 +365,4 @@ def music_pair_texts(texts: list[str], dance: bool, key: str, avoid=frozenset())
              for t in rng.permutation(texts)[:4]]
     if dance:
         extra += natural_texts("dance-short", MUSIC_MOODS[int(rng.integers(len(MUSIC_MOODS)))], None, rng, n=6)
-    norm = lambda t: " ".join(t.lower().strip(" .!?").split())  # noqa: E731
-    return list(dict.fromkeys(list(texts) + [t for t in extra if norm(t) not in avoid]))
+    return list(dict.fromkeys(list(texts) + [t for t in extra if text_key(t) not in avoid]))

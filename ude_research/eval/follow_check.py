@@ -218,10 +218,6 @@ def _share(values) -> float | None:
     return round(float(np.mean(v)), 3) if v else None
 
 
-def _norm(text: str) -> str:
-    return " ".join(text.lower().strip(" .!?").split())
-
-
 def summarise(rows: list[dict], kinds) -> dict:
     """Per kind: samples, pass share, read-back share, median and range of the value."""
     out = {}
@@ -328,8 +324,10 @@ def run(model=None, seeds: int = 3, seconds: float = 4.0, kinds=None, limit: int
     if ds is not None:
         # short commands ("walk", "run!") can coincide with a training text; the headline
         # leaves those prompts out
-        seen = {_norm(t) for c in ds.split("train") for t in c.texts}
-        unseen = [r for r in rows if _norm(r["prompt"]) not in seen]
+        from ude_research.data.texts import text_key
+
+        seen = {text_key(t) for c in ds.split("train") for t in c.texts}
+        unseen = [r for r in rows if text_key(r["prompt"]) not in seen]
         overlap = sorted({r["prompt"] for r in rows} - {r["prompt"] for r in unseen})
         result["in_training_texts"] = overlap
         result["overall_unseen"] = overall(unseen, summarise(unseen, prompts))
