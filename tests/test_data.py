@@ -224,7 +224,7 @@ def tree(tmp_path_factory):
 def built(tree, tmp_path_factory):
     out = tmp_path_factory.mktemp("out") / "ds"
     cfg = D.BuildConfig(tree, out, tmp_path_factory.mktemp("scratch"), seed=0, workers=1,
-                        music_tempos=1, music_rhythmic=1)
+                        music_tempos=1, music_rhythmic=1, music_upper_body=1)
     logs = []
     report = D.build_dataset(cfg, logs.append)
     return out, report, logs
@@ -280,17 +280,30 @@ def test_build_mirror_swaps_sides(built):
 
 
 def test_build_music_pairs(built):
-    from ude_research.data.dataset import AUDIO_PER_FRAME, MotionDataset
+    from ude_core.motion.features import decode
+    from ude_research.data.dataset import AUDIO_PER_FRAME, MotionDataset, is_dance
 
     out, report, _ = built
     ds = MotionDataset.load(out)
-    music = [c for c in ds.clips if c.has_audio]
+    music = [c for c in ds.clips if c.has_audio and not c.tags.get("legs_held")]
     assert music and report["music"]["pairs"] == len(music)
     for c in music:
         assert 70 <= c.bpm <= 180
         assert ds.clip_audio(c).shape == (c.length * AUDIO_PER_FRAME, 438)
         assert c.tags["paired_from"] in {x.name for x in ds.clips}
     assert {"dance", "rhythmic"} & set(report["music"]["by_kind"])
+    # Each train dance pairing again on held legs, on the same music, told as an upper-body dance.
+    held = [c for c in ds.clips if c.tags.get("legs_held")]
+    names = {c.name: c for c in ds.clips}
+    dances = [c for c in music if is_dance(c) and c.split == "train"]
+    assert dances and report["music"]["legs_held"] == len(held) == len(dances)
+    for c in held:
+        pair = names[c.name.removesuffix("_legs_held")]
+        assert c.split == "train" and c.length == pair.length and np.array_equal(ds.clip_audio(c), ds.clip_audio(pair))
+        assert not set(c.texts) & set(pair.texts) and len(c.texts) >= 8
+        ankles = decode(ds.clip_features(c), ds.frame_repr).joints()[:, [7, 8]]
+        assert np.abs(ankles - ankles[:1]).max() < 1e-3
+    assert "held still" in (out / "MODEL_CARD_DATA.md").read_text()
 
 
 def test_texts_come_from_labels_kinds_and_the_motion(built):
@@ -322,8 +335,16 @@ def test_ude_data_texts_rewrites_the_texts_in_place(built, tmp_path):
     assert all(c.texts != ["stale"] for c in ds.clips)
     same = sum(a.texts == b.texts for a, b in zip(ds.clips, fresh.clips))
     assert same >= 0.8 * len(ds.clips)  # as the build wrote them (decoded motion may cross a threshold)
-    music = next(c for c in ds.clips if c.has_audio)
+    music = next(c for c in ds.clips if c.has_audio and not c.tags.get("legs_held"))
     assert music.texts == next(c for c in ds.clips if c.name == music.tags["paired_from"]).texts
+    held = next(c for c in ds.clips if c.tags.get("legs_held"))
+    assert held.texts == next(c for c in fresh.clips if c.name == held.name).texts  # not its clip's
+    meta = json.loads((copy / "clips.json").read_text())
+    meta["info"]["music"]["music_texts"] = True  # as `ude data build --music-texts` writes it
+    (copy / "clips.json").write_text(json.dumps(meta))
+    retext_dataset(copy, seed=0, log=lambda *_: None)
+    named = next(c for c in MotionDataset.load(copy).clips if c.name == music.name)
+    assert named.texts[:len(music.texts)] == music.texts and len(named.texts) > len(music.texts)
 
 
 def test_rebuild_keeps_existing_split(built, tree, tmp_path):
@@ -352,6 +373,10 @@ def test_cli_parser_and_errors(tmp_path):
         a.func(a)
     a = p.parse_args(["data", "build", "--source", str(tmp_path / "missing"), "--out", str(tmp_path / "o")])
     with pytest.raises(UDEError, match="does not exist"):
+        a.func(a)
+    a = p.parse_args(["data", "build", "--source", str(tmp_path), "--out", str(tmp_path / "o"),
+                      "--music-tempos", "2", "--music-upper-body", "3"])
+    with pytest.raises(UDEError, match="--music-upper-body must be in 0..--music-tempos"):
         a.func(a)
 
 

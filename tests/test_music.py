@@ -132,3 +132,37 @@ def test_a_wide_spread_puts_the_same_motion_at_many_tempos():
     rng = np.random.default_rng(1)
     factors = [bpm / (100 * ratio) for bpm, ratio in (P.choose_tempo(100, rng, jitter=0.3) for _ in range(200))]
     assert 0.7 - 1e-9 <= min(factors) < 0.8 and 1.2 < max(factors) <= 1.3 + 1e-9
+
+
+def test_hold_legs_keeps_the_upper_body_on_planted_feet():
+    from ude_core.motion import rotations as rot
+
+    rng = np.random.default_rng(3)
+    m = _bouncer(4.0, seed=4)
+    t = np.arange(m.num_frames) / 20.0
+    poses = m.poses.copy()
+    poses[:, 0] = np.stack([0.3 * np.sin(2 * t), 1.5 * t, 0.1 * np.cos(3 * t)], 1)  # tilts and turns around
+    poses[:, 3, 2] = 0.4 * np.sin(5 * t)
+    poses[:, 18:20] = rng.normal(0, 0.3, (len(t), 2, 3)).cumsum(0) * 0.1
+    m = Motion(20.0, m.trans + np.stack([0.5 * t, 0 * t, 0.2 * t], 1), poses)
+    h = P.hold_legs(m)
+    j, k = m.joints(), h.joints()
+    assert h.num_frames == m.num_frames and h.fps == 20.0
+    # The feet and the pelvis never move and the lowest foot is on the floor.
+    assert np.abs(k[:, [0, 7, 8, 10, 11]] - k[:1, [0, 7, 8, 10, 11]]).max() < 1e-5
+    assert abs(k[:, [7, 8, 10, 11], 1].min()) < 1e-5
+    # The torso keeps its tilt and twist off the heading: the spine's global rotation, with the
+    # heading taken out, is the original's.
+    from ude_core.motion.features import heading_yaw
+
+    def off_heading(motion):
+        root = rot.axis_angle_to_matrix(motion.poses[:, 0].astype(np.float64))
+        yaw = heading_yaw(root)
+        heading = rot.axis_angle_to_matrix(np.stack([0 * yaw, yaw, 0 * yaw], 1))
+        return np.swapaxes(heading, -1, -2) @ root @ rot.axis_angle_to_matrix(motion.poses[:, 3].astype(np.float64))
+
+    first = off_heading(h)[:1] @ np.swapaxes(off_heading(m)[:1], -1, -2)  # the held clip's one constant turn
+    assert np.allclose(off_heading(h), first @ off_heading(m), atol=1e-5)
+    # Arms move as before about the chest.
+    rel = lambda x: np.diff(x[:, 20] - x[:, 9], axis=0)
+    assert np.linalg.norm(rel(k), axis=-1).mean() > 0.5 * np.linalg.norm(rel(j), axis=-1).mean() > 0

@@ -196,3 +196,18 @@ def test_music_pair_texts_name_the_music_and_give_dances_moods():
     assert len(music_pair_texts(["a person dances"], False, "dance_music3")) == 2  # no moods
     avoid = frozenset(text_key(t) for t in walk[5:])
     assert music_pair_texts(own, False, "walk_music0", avoid) == own
+
+
+def test_an_upper_body_dance_is_told_as_one_and_never_as_the_checks_prompts():
+    from ude_research.data.texts import evaluation_prompts, music_pair_texts, text_key
+    from ude_research.eval.music_check import PROMPTS
+
+    own = ["a person dances", "someone dances a routine"]
+    held = music_pair_texts(own, True, "cmu_05_02_music0_legs_held", evaluation_prompts(), legs_held=True)
+    assert len(held) >= 8 and not set(held) & set(own)
+    assert held == music_pair_texts(own, True, "cmu_05_02_music0_legs_held", evaluation_prompts(), legs_held=True)
+    words = ("upper", "waist", "feet", "legs", "arms", "shoulders", "spot", "step", "still", "top half", "chest")
+    assert sum(any(w in t.lower() for w in words) for t in held) >= 0.7 * len(held)
+    assert not {text_key(t) for t in held} & {text_key(p) for p in PROMPTS}
+    assert len(P.natural_texts("dance-upper-body", "happy", None, np.random.default_rng(0), n=12)) == 12
+    assert "dance-upper-body" not in P.KIND_VERBS  # not a label of the data

@@ -622,3 +622,15 @@ def test_music_token_noise_sets_the_music_windows_rate_alone(data, config_file, 
 def test_shares_outside_0_to_1_are_refused_before_anything_loads(name, value, tmp_path):
     with pytest.raises(UDEError, match=f"--{name.replace('_', '-')} is a share from 0 to 1, got {value}"):
         T.train(opts("utt", tmp_path / "no-data", tmp_path / "m", **{name: value}))
+
+
+def test_music_alone_is_only_ever_a_whole_dance():
+    from ude_research.train.utt_stage import DANCE_PROMPT, prompt_share
+
+    def clip(**tags):
+        return Clip("c", "bandai", "train", ["t"], 0, 80, audio_start=0, bpm=120.0, tags=tags)
+
+    assert prompt_share(clip(content="walk")) == 1.0  # a walk to music is asked for
+    assert prompt_share(clip(content="dance-short")) == DANCE_PROMPT < 1.0
+    assert prompt_share(clip(stratum="cmu:dance")) == DANCE_PROMPT
+    assert prompt_share(clip(content="dance-short", legs_held=True)) == 1.0

@@ -40,8 +40,8 @@ from ude_research.data.dataset import is_dance
 from ude_research.data.describe import add_texts_parser, clip_rng, describe_clip, mirrored_texts
 from ude_research.data.sources import BANDAI_LICENCE, CMU_LICENCE, SourceClip, list_clips, locate_sources
 from ude_research.data.splits import FRACTIONS, assign_splits, read_existing_splits, stratum
-from ude_research.data.texts import (CMU_TEMPLATES, HELD_OUT_CMU, HELD_OUT_TEMPLATES, TEMPLATES, music_pair_texts,
-                                     split_texts, text_key)
+from ude_research.data.texts import (CMU_TEMPLATES, HELD_OUT_CMU, HELD_OUT_TEMPLATES, TEMPLATES, evaluation_prompts,
+                                     music_pair_texts, split_texts)
 
 
 @dataclass
@@ -57,6 +57,7 @@ class BuildConfig:
     music_rhythmic: int = 700  # rhythmic clips (walks, runs) paired once each, at most
     music_spread: float = 0.3  # tempo up to +-30 % off the motion's own (music_pairs.pair_with_music)
     music_texts: bool = False  # pairings also described with the music named and dances in moods (texts.music_pair_texts)
+    music_upper_body: int = 0  # of a train dance clip's pairings, this many again on held legs (music_pairs.hold_legs)
     frame_repr: str = "rot6d"
 
 
@@ -79,16 +80,6 @@ def _pool_map(fn, items, workers):
         except BrokenProcessPool:
             raise UDEError("a worker process of the build died (a crash in a native library; run again, "
                            "or with --workers 1 to see it)") from None
-
-
-def _evaluation_prompts() -> frozenset[str]:
-    """The prompts of the checks, normalised: generated descriptions never take one."""
-    from ude_research.eval.dev_prompts import DEV_PROMPTS
-    from ude_research.eval.music_check import PROMPTS as MUSIC_PROMPTS
-    from ude_research.eval.prompt_set import PROMPTS
-
-    every = [*MUSIC_PROMPTS, *(p for v in (*PROMPTS.values(), *DEV_PROMPTS.values()) for p in v)]
-    return frozenset(text_key(p) for p in every)
 
 
 def _pair_worker(args):
@@ -138,6 +129,7 @@ def build_dataset(cfg: BuildConfig, log=print) -> dict:
 def _build(cfg, out, specs, notes, t_start, log):
     from ude_core.motion.features import encode
     from ude_research.data.dataset import Clip, MotionDataset
+    from ude_research.data.music_pairs import hold_legs
 
     if cfg.limit is not None:
         if cfg.limit <= 0:
@@ -231,7 +223,7 @@ def _build(cfg, out, specs, notes, t_start, log):
         args = [(f"{n}_music{v}", m, (cfg.seed * 1_000_003 + zlib.crc32(f"{n}/{v}".encode())) % 2 ** 31,
                  cfg.music_spread) for n, m, v, _ in jobs]
         audio_offset = 0
-        avoid = _evaluation_prompts() if cfg.music_texts else frozenset()
+        avoid = evaluation_prompts() if cfg.music_texts or cfg.music_upper_body else frozenset()
         stats = {"before": [], "uniform": [], "after": [], "tracked": []}
         by_kind = {"dance": [], "rhythmic": []}
         warp_kinds = {}
@@ -253,8 +245,18 @@ def _build(cfg, out, specs, notes, t_start, log):
             clips.append(Clip(pname, base.source, base.split, texts, offset, len(feats),
                               audio_start=audio_offset, bpm=float(pair.music.bpm), tags=tags))
             rows.append(feats)
-            audio_rows.append(pair.audio)
             offset += len(feats)
+            # Train clips only, so the checks' test clips stay what was captured. The same
+            # music rows serve both clips.
+            if is_dance(base) and base.split == "train" and jobs[k][2] < cfg.music_upper_body:
+                held = encode(hold_legs(pair.motion), cfg.frame_repr)
+                texts = music_pair_texts(base.texts, True, pname + "_legs_held", avoid, legs_held=True)
+                clips.append(Clip(pname + "_legs_held", base.source, base.split, texts, offset, len(held),
+                                  audio_start=audio_offset, bpm=float(pair.music.bpm),
+                                  tags=dict(tags, legs_held=True)))
+                rows.append(held)
+                offset += len(held)
+            audio_rows.append(pair.audio)
             audio_offset += len(pair.audio)
             for key, v in (("before", pair.bas_before), ("uniform", pair.bas_uniform),
                            ("after", pair.bas_after), ("tracked", pair.bas_after_tracked)):
@@ -274,6 +276,7 @@ def _build(cfg, out, specs, notes, t_start, log):
                             "bas_tempo_only_mean": _mean([x[1] for x in v]),
                             "bas_after_mean": _mean([x[2] for x in v])} for k, v in by_kind.items() if v},
             "kept_version": warp_kinds,
+            "legs_held": sum(bool(c.tags.get("legs_held")) for c in clips),
         }
 
     # 6. Save.
@@ -342,7 +345,8 @@ def _info(cfg, report) -> dict:
                   "genres": sorted(GENRES),
                   "bpm_range": [70, 180], "pairs": report["music"].get("pairs", 0),
                   "pairing": "motion time-warped so its kinematic beats land on the music's beats "
-                             "(music_pairs.pair_with_music)"},
+                             "(music_pairs.pair_with_music)",
+                  "music_texts": cfg.music_texts, "upper_body": cfg.music_upper_body},
         "dedup_policy": report["dedup_policy"],
     }
 
@@ -394,6 +398,8 @@ def add_data_parser(subparsers) -> None:
                    help="how far a paired tempo may lie from the motion's own, as a fraction (default 0.3)")
     b.add_argument("--music-texts", action="store_true",
                    help="describe each pairing also with the music named, and dances in moods")
+    b.add_argument("--music-upper-body", type=int, default=0, metavar="N",
+                   help="of each train dance clip's pairings, N also on held legs: an upper-body dance (default 0)")
     b.add_argument("--no-music", action="store_true", help="skip the music pairing")
     b.set_defaults(func=cmd_data_build)
     add_texts_parser(sub)
@@ -407,11 +413,13 @@ def cmd_data_build(a) -> int:
         raise UDEError("--workers must be at least 1")
     if not 0 <= a.music_spread < 0.9:
         raise UDEError(f"--music-spread must be in 0..0.9, got {a.music_spread}")
+    if not 0 <= a.music_upper_body <= a.music_tempos:
+        raise UDEError(f"--music-upper-body must be in 0..--music-tempos ({a.music_tempos}), got {a.music_upper_body}")
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     cfg = BuildConfig(Path(a.source), out, Path(a.scratch) if a.scratch else None, a.limit, a.seed,
                       a.workers, not a.no_music, a.music_tempos, a.music_rhythmic, a.music_spread,
-                      music_texts=a.music_texts)
+                      music_texts=a.music_texts, music_upper_body=a.music_upper_body)
 
     def log(msg):
         print(msg, flush=True)

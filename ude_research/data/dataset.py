@@ -169,7 +169,12 @@ def draw_clips(n: int, batch: int, rng: np.random.Generator, p: np.ndarray | Non
 
 def is_dance(clip: Clip) -> bool:
     """A dance clip of the data build (Bandai's dance kinds, CMU's dance subject)."""
-    return clip.tags.get("content", "").startswith("dance") or clip.tags.get("stratum") == "cmu:dance"
+    return dance_tags(clip.tags)
+
+
+def dance_tags(tags: dict) -> bool:
+    """Whether a clip's tags are a dance's (is_dance)."""
+    return tags.get("content", "").startswith("dance") or tags.get("stratum") == "cmu:dance"
 
 
 def stratum_weights(clips: list[Clip], balance: float) -> np.ndarray | None:

@@ -5,7 +5,8 @@ the label templates (texts.py, a few held out of training), many natural descrip
 its kind written for this project (phrasings.py, Bandai only: CMU's labels are free text)
 and sentences computed from the motion itself (motion_texts.py: speed, direction, turns,
 the limb used), which every clip gets. A mirror's texts are its original's with left and
-right swapped; a music pairing keeps its clip's texts.
+right swapped; a music pairing keeps its clip's texts, and with the build's `--music-texts`
+or on held legs gets more (texts.music_pair_texts).
 
 `ude data texts DATASET` recomputes the texts of a built dataset in place (clips.json,
 written atomically) from the labels in its clips' tags and their decoded motion, so that
@@ -23,7 +24,9 @@ import numpy as np
 from ude_core.errors import UDEError, atomic_output
 from ude_core.motion.motion import swap_left_right
 from ude_research.data.convert import dominant_side
-from ude_research.data.texts import SIDE_CONTENT, bandai_texts, cmu_texts, split_texts
+from ude_research.data.dataset import dance_tags
+from ude_research.data.texts import (SIDE_CONTENT, bandai_texts, cmu_texts, evaluation_prompts, music_pair_texts,
+                                     split_texts)
 
 NATURAL_PER_CLIP = 8  # natural descriptions of a Bandai clip's kind
 MOTION_PER_CLIP = 3  # sentences computed from the motion
@@ -70,6 +73,8 @@ def retext_dataset(root: Path, seed: int = 0, log=print) -> dict:
     frame_repr = meta.get("frame_repr", "rot6d")
     clips = meta["clips"]
     by_name = {c["name"]: c for c in clips}
+    music_texts = meta.get("info", {}).get("music", {}).get("music_texts", False)
+    avoid = evaluation_prompts()
     tables: dict[str, dict[str, str]] = {}
     for c in clips:  # originals first: mirrors and music pairings copy theirs
         tags = c.get("tags", {})
@@ -91,6 +96,8 @@ def retext_dataset(root: Path, seed: int = 0, log=print) -> dict:
         if base_tags.get("mirrored"):
             table = mirrored_texts(table)
         texts, held = split_texts(table, c["split"])
+        if "paired_from" in tags and (music_texts or tags.get("legs_held")):
+            texts = music_pair_texts(texts, dance_tags(tags), c["name"], avoid, bool(tags.get("legs_held")))
         if held:
             tags["heldout_texts"] = held
         else:

@@ -15,7 +15,7 @@ keeps that one. The Beat Align Score (`ude_core.motion.beats`) measures how well
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -192,3 +192,28 @@ def pair_with_music(motion: Motion, seed: int, *, genre: str | None = None,
         bas_uniform=uniform, bas_after=motion_bas(warped, music.beats),
         bas_after_tracked=motion_bas(warped, tracked),
         natural_bpm=float(nat), ratio=float(ratio), info=info)
+
+
+LEG_JOINTS = (1, 2, 4, 5, 7, 8, 10, 11)  # SMPL hips, knees, ankles, feet
+SPINE = 3
+
+
+def hold_legs(motion: Motion) -> Motion:
+    """The motion from the waist up on still legs: a dance done "with the upper body only",
+    which no capture in the data shows. The pelvis stays upright at its first place and the
+    legs straight (SMPL's rest pose), so the feet never move; the pelvis's tilt and its twist
+    off its heading pass to the spine, so the torso leans and turns as it did, but the
+    dance's turns of the whole body are gone (over planted feet they would wring the waist)."""
+    from ude_core.motion import rotations as rot
+    from ude_core.motion.features import heading_yaw
+
+    root = rot.axis_angle_to_matrix(motion.poses[:, 0].astype(np.float64))
+    yaw = heading_yaw(root)
+    heading = rot.axis_angle_to_matrix(np.stack([np.zeros_like(yaw), yaw, np.zeros_like(yaw)], -1))
+    tilt = np.swapaxes(heading, -1, -2) @ root
+    poses = motion.poses.astype(np.float64).copy()
+    poses[:, SPINE] = rot.matrix_to_axis_angle(tilt @ rot.axis_angle_to_matrix(poses[:, SPINE]))
+    poses[:, 0] = 0.0
+    poses[:, list(LEG_JOINTS)] = 0.0
+    trans = np.repeat(motion.trans[:1], motion.num_frames, axis=0)
+    return replace(motion, poses=poses.astype(motion.poses.dtype), trans=trans.astype(motion.trans.dtype)).canonicalize()

@@ -257,6 +257,22 @@ _SIDE_BASE: dict[str, tuple[str, ...]] = {
 }
 _LABEL_SIDE = {c: s for c in _BASE for s in ("left", "right") if c.endswith(f"-{s}-hand")}
 
+# Kinds that no capture shows and the data build makes from one that does
+# (music_pairs.hold_legs: a dance on still legs). Worded apart from music_check's prompts
+# ("dances with the arms only"), which stay a test of the words' meaning.
+_MADE_BASE: dict[str, tuple[str, ...]] = {
+    "dance-upper-body": (
+        "dance with just the upper body", "dance from the waist up", "keep the feet planted and ~dance",
+        "groove with the shoulders and arms", "sway the torso and ~swing the arms", "do an upper-body dance",
+        "dance without moving the feet", "dance with the upper body, legs still", "stand still and ~dance",
+        "move {their} arms and shoulders to the beat", "bop the shoulders and ~swing the arms",
+        "dance rooted to the spot", "dance with the top half of the body", "dance without taking a step",
+        "keep the legs still and ~groove", "dance with the arms and chest", "throw the arms around, feet fixed",
+        "stay planted and ~move the arms to the rhythm", "do arm and shoulder moves to the song",
+        "dance standing, with the legs kept still",
+    ),
+}
+
 # --- conjugation ------------------------------------------------------------------------
 
 
@@ -449,7 +465,7 @@ class _Kind:
 
     def __init__(self, content: str, side: str | None):
         self.content = content
-        self.phrases = _BASE[content]
+        self.phrases = _BASE[content] if content in _BASE else _MADE_BASE[content]
         self.side_phrases: tuple[str, ...] = ()
         if content in _LABEL_SIDE:  # already holds its side phrases
             return
@@ -534,7 +550,7 @@ TYPO_RATE = 0.125
 
 def _generate(content: str, style: str, side: str | None, rng: np.random.Generator, n: int,
               typo_rate: float) -> list[str]:
-    if content not in _BASE:
+    if content not in _BASE and content not in _MADE_BASE:
         raise UDEError(f"unknown Bandai content label {content!r}")
     if style not in BANDAI_STYLE:
         raise UDEError(f"unknown Bandai style label {style!r}")
@@ -581,7 +597,7 @@ def _vocabulary() -> frozenset[str]:
     """Every word the generator can write without a typo (so a typo never lands on a real word)."""
     parts: list[str] = list(SUBJECTS) + list(_NOUNS) + [o for o, _ in _COMMANDS]
     parts += ["is his her their your left right a an the my"]
-    for ps in list(_BASE.values()) + list(_SIDE_BASE.values()):
+    for ps in list(_BASE.values()) + list(_SIDE_BASE.values()) + list(_MADE_BASE.values()):
         for p in ps:
             parts += [_conjugate(p, f) for f in ("third", "gerund", "base")]
     for st in BANDAI_STYLE.values():

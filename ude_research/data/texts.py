@@ -351,16 +351,31 @@ def text_key(text: str) -> str:
     return " ".join(text.lower().strip(" .!?").split())
 
 
-def music_pair_texts(texts: list[str], dance: bool, key: str, avoid=frozenset()) -> list[str]:
+def evaluation_prompts() -> frozenset[str]:
+    """The prompts of the checks, as `text_key`s: generated descriptions never take one."""
+    from ude_research.eval.dev_prompts import DEV_PROMPTS
+    from ude_research.eval.music_check import PROMPTS as MUSIC_PROMPTS
+    from ude_research.eval.prompt_set import PROMPTS
+
+    every = [*MUSIC_PROMPTS, *(p for v in (*PROMPTS.values(), *DEV_PROMPTS.values()) for p in v)]
+    return frozenset(text_key(p) for p in every)
+
+
+def music_pair_texts(texts: list[str], dance: bool, key: str, avoid=frozenset(), legs_held: bool = False) -> list[str]:
     """A music pairing's descriptions: its clip's own, four of them with the music named
     ("a person walks to the music"), and for a dance six more in a mood ("dances happily"),
     since the clips that carry style words are nearly all walks and runs. Without these a
     prompt's style word or its "to the beat" decides what the music makes (a happy person
-    walks), not its verb. `key` seeds the choice; texts whose `text_key` is in `avoid`
-    (evaluation prompts) are never added."""
+    walks), not its verb. A dance on held legs (`music_pairs.hold_legs`) gets ten texts of
+    an upper-body dance instead of its clip's, which say nothing of the feet. `key` seeds
+    the choice; texts whose `text_key` is in `avoid` (evaluation prompts) are never added."""
     from ude_research.data.phrasings import natural_texts
 
     rng = np.random.default_rng(zlib.crc32(key.encode()))
+    if legs_held:
+        made = natural_texts("dance-upper-body", "normal", None, rng, n=5)
+        made += natural_texts("dance-upper-body", MUSIC_MOODS[int(rng.integers(len(MUSIC_MOODS)))], None, rng, n=5)
+        return [t for t in dict.fromkeys(made) if text_key(t) not in avoid]
     extra = [f"{t.rstrip(' .!?')} {MUSIC_PHRASES[int(rng.integers(len(MUSIC_PHRASES)))]}"
              for t in rng.permutation(texts)[:4]]
     if dance:

@@ -14,9 +14,10 @@ With the UTT's additions switched on in the config:
   A quarter of the windows that see retrieved clips get a text that names no action
   (BLIND_TEXT), so that the model learns to read the action from them: at generation the
   retrieved clips are often right where an unseen wording is not understood.
-- `audio_prompt`: a music window of a walk or run always carries one of its clip's texts
-  as prompt, a dance window half of the time; so music alone means dance, and a prompt can
-  ask for a walk to the beat. Prompted windows get retrieval by their prompt.
+- `audio_prompt`: a music window of a walk or run (or of a dance on held legs) always
+  carries one of its clip's texts as prompt, a dance window half of the time; so music
+  alone means dance, and a prompt can ask for a walk to the beat or the upper body only.
+  Prompted windows get retrieval by their prompt.
 - `beat_features`: each music slot hears the beat phase of its clip's music.
 
 With `--beat-weight`, music steps also learn to slow on the beats (beat_loss.py). With
@@ -43,6 +44,13 @@ BLIND_TEXT = "a person"
 RETRIEVAL_MIN_TOKENS = 10
 TEXT_MIN_TOKENS = 8  # text windows take clips of at least 1.6 s (see UTTStage.__init__)
 DANCE_PROMPT = 0.5  # share of dance music windows that carry their clip's text as prompt
+
+
+def prompt_share(clip) -> float:
+    """The share of a music clip's windows that carry one of its texts as prompt: a dance's
+    half (the other half is music alone), every other one's all. A dance on held legs is
+    what its prompt asks for, never what music alone should make."""
+    return DANCE_PROMPT if is_dance(clip) and not clip.tags.get("legs_held", False) else 1.0
 
 
 class TextCache:
@@ -290,11 +298,11 @@ class UTTStage:
             extra["beats"] = beats.to(dev)
         if cfg.utt.audio_prompt and self.texts is not None:
             texts = self._texts(spans, rng)
+            share = [prompt_share(ds.clips[ci]) for ci in clip_ids]
             if rng is None:  # validation: walks and runs prompted, dance not
-                keep = np.array([bool(t) and not is_dance(ds.clips[ci]) for t, ci in zip(texts, clip_ids)])
+                keep = np.array([bool(t) and s == 1.0 for t, s in zip(texts, share)])
             else:
-                keep = np.array([bool(t) and (not is_dance(ds.clips[ci]) or rng.random() < DANCE_PROMPT)
-                                 for t, ci in zip(texts, clip_ids)])
+                keep = np.array([bool(t) and (s == 1.0 or rng.random() < s) for t, s in zip(texts, share)])
             if keep.any():
                 filler = next(t for t, k in zip(texts, keep) if k)  # rows without a prompt weigh 0
                 texts = [t or filler for t in texts]
