@@ -306,6 +306,15 @@ def test_build_music_pairs(built):
     assert "held still" in (out / "MODEL_CARD_DATA.md").read_text()
 
 
+def test_the_data_card_says_the_music_texts_option(built):
+    from ude_research.data.card import data_card
+
+    report = built[1]
+    assert report["music"]["music_texts"] is False and "music named" not in data_card(report)
+    named = data_card({**report, "music": {**report["music"], "music_texts": True}})
+    assert "described with the music named" in named and "in a mood" in named
+
+
 def test_texts_come_from_labels_kinds_and_the_motion(built):
     from ude_research.data.dataset import MotionDataset
 

@@ -277,6 +277,7 @@ def _build(cfg, out, specs, notes, t_start, log):
                             "bas_after_mean": _mean([x[2] for x in v])} for k, v in by_kind.items() if v},
             "kept_version": warp_kinds,
             "legs_held": sum(bool(c.tags.get("legs_held")) for c in clips),
+            "music_texts": cfg.music_texts,
         }
 
     # 6. Save.

@@ -63,6 +63,10 @@ def data_card(r: dict) -> str:
         for kind, d in m["by_kind"].items():
             out.append(f"- {kind}: {d['pairs']} pairs; BAS {d['bas_before_mean']} before, {d['bas_tempo_only_mean']} "
                        f"tempo only, {d['bas_after_mean']} after.")
+        if m.get("music_texts"):
+            out.append("- Each pairing is also described with the music named (four of its clip's texts, as "
+                       "\"a person walks to the music\"), and each dance pairing in a mood too (six texts, as "
+                       "\"dances happily\"), never in the words of an evaluation prompt (texts.music_pair_texts).")
         if m.get("legs_held"):
             out.append(f"- {m['legs_held']} of the train dance pairings again with the legs held still and the "
                        "pelvis fixed (the upper body as danced; music_pairs.hold_legs), described as a dance of "
