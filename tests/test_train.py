@@ -18,7 +18,7 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from ude_research.train import train as T
-from ude_research.train.options import EXIT_STOPPED, TrainOptions
+from ude_research.train.options import EXIT_STOPPED, TrainOptions, recipe
 from ude_research.train.vq_stage import VQStage
 from ude_core.models.bundle import load_bundle
 from ude_core.models.config import DMDConfig, MATEConfig, UTTConfig, VQConfig, default_config
@@ -618,19 +618,20 @@ def test_music_token_noise_sets_the_music_windows_rate_alone(data, config_file, 
 
 
 @pytest.mark.parametrize("name, value", [("token_noise", 1.5), ("self_retrieval", -0.1), ("audio_ratio", 2.0),
-                                         ("music_token_noise", -0.5)])
+                                         ("music_token_noise", -0.5), ("dance_prompt", 1.2)])
 def test_shares_outside_0_to_1_are_refused_before_anything_loads(name, value, tmp_path):
     with pytest.raises(UDEError, match=f"--{name.replace('_', '-')} is a share from 0 to 1, got {value}"):
         T.train(opts("utt", tmp_path / "no-data", tmp_path / "m", **{name: value}))
 
 
 def test_music_alone_is_only_ever_a_whole_dance():
-    from ude_research.train.utt_stage import DANCE_PROMPT, prompt_share
+    from ude_research.train.utt_stage import prompt_share
 
     def clip(**tags):
         return Clip("c", "bandai", "train", ["t"], 0, 80, audio_start=0, bpm=120.0, tags=tags)
 
-    assert prompt_share(clip(content="walk")) == 1.0  # a walk to music is asked for
-    assert prompt_share(clip(content="dance-short")) == DANCE_PROMPT < 1.0
-    assert prompt_share(clip(stratum="cmu:dance")) == DANCE_PROMPT
-    assert prompt_share(clip(content="dance-short", legs_held=True)) == 1.0
+    assert prompt_share(clip(content="walk"), 0.25) == 1.0  # a walk to music is asked for
+    assert prompt_share(clip(content="dance-short"), 0.25) == 0.25
+    assert prompt_share(clip(stratum="cmu:dance"), 0.5) == 0.5
+    assert prompt_share(clip(content="dance-short", legs_held=True), 0.0) == 1.0
+    assert "dance_prompt" in recipe(TrainOptions(stage="utt", data="d", out="o"))  # a bundle says its share

@@ -60,6 +60,7 @@ class TrainOptions:
     self_retrieval: float = 0.0      # utt: share of retrieved text windows shown their own clip first
     token_noise: float = 0.0         # utt: a window's history swapped for random codes, at rates up to this
     music_token_noise: float | None = None  # utt: that rate on music windows (None: token_noise)
+    dance_prompt: float = 0.5        # utt: share of dance music windows prompted with their text (the rest: music alone)
 
 
 # The options that shape what a run learns; state.json keeps them so that a bundle can say how
@@ -67,7 +68,7 @@ class TrainOptions:
 RECIPE = ("steps", "batch", "lr", "warmup", "schedule", "window", "seed", "adv", "adv_start",
           "audio_ratio", "audio_batch", "token_stride", "restart_every", "grad_clip",
           "weight_decay", "init", "balance", "decoder_only", "foot_weight", "beat_weight", "self_retrieval",
-          "token_noise", "music_token_noise")
+          "token_noise", "music_token_noise", "dance_prompt")
 
 
 def recipe(opts: TrainOptions) -> dict:

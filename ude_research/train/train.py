@@ -76,7 +76,7 @@ def train(opts: TrainOptions) -> dict:
     for name in ("steps", "batch", "log_every"):
         if getattr(opts, name) < 1:
             raise UDEError(f"--{name.replace('_', '-')} must be at least 1")
-    for name in ("audio_ratio", "self_retrieval", "token_noise", "music_token_noise"):
+    for name in ("audio_ratio", "self_retrieval", "token_noise", "music_token_noise", "dance_prompt"):
         if getattr(opts, name) is not None and not 0 <= getattr(opts, name) <= 1:
             raise UDEError(f"--{name.replace('_', '-')} is a share from 0 to 1, got {getattr(opts, name)}")
     if opts.schedule not in ("cosine", "step", "constant"):
@@ -238,6 +238,9 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
                         "from [0, RATE] (default 0: off)")
     p.add_argument("--music-token-noise", type=float, default=None, metavar="RATE",
                    help="utt: that rate on the music windows alone (default: --token-noise's)")
+    p.add_argument("--dance-prompt", type=float, default=0.5, metavar="SHARE",
+                   help="utt, a config with music prompts: share of the dance music windows that carry "
+                        "their clip's text; the rest teach music alone (default 0.5)")
     p.add_argument("--grad-clip", type=float, default=1.0)
     p.add_argument("--weight-decay", type=float, default=0.01)
     p.add_argument("--text-weights", help="CLIP ViT-B/32 weights, for a config with the CLIP text encoder")

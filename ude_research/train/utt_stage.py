@@ -43,14 +43,13 @@ BLIND_TEXT = "a person"
 # its action; the raises that short have longer takes in the index.
 RETRIEVAL_MIN_TOKENS = 10
 TEXT_MIN_TOKENS = 8  # text windows take clips of at least 1.6 s (see UTTStage.__init__)
-DANCE_PROMPT = 0.5  # share of dance music windows that carry their clip's text as prompt
 
 
-def prompt_share(clip) -> float:
+def prompt_share(clip, dance_share: float) -> float:
     """The share of a music clip's windows that carry one of its texts as prompt: a dance's
-    half (the other half is music alone), every other one's all. A dance on held legs is
+    dance_share (the rest is music alone), every other one's all. A dance on held legs is
     what its prompt asks for, never what music alone should make."""
-    return DANCE_PROMPT if is_dance(clip) and not clip.tags.get("legs_held", False) else 1.0
+    return dance_share if is_dance(clip) and not clip.tags.get("legs_held", False) else 1.0
 
 
 class TextCache:
@@ -298,9 +297,10 @@ class UTTStage:
             extra["beats"] = beats.to(dev)
         if cfg.utt.audio_prompt and self.texts is not None:
             texts = self._texts(spans, rng)
-            share = [prompt_share(ds.clips[ci]) for ci in clip_ids]
-            if rng is None:  # validation: walks and runs prompted, dance not
-                keep = np.array([bool(t) and s == 1.0 for t, s in zip(texts, share)])
+            share = [prompt_share(ds.clips[ci], self.run.opts.dance_prompt) for ci in clip_ids]
+            if rng is None:  # validation, whatever the option: walks and runs prompted, dance not
+                keep = np.array([bool(t) and prompt_share(ds.clips[ci], 0.0) == 1.0
+                                 for t, ci in zip(texts, clip_ids)])
             else:
                 keep = np.array([bool(t) and (s == 1.0 or rng.random() < s) for t, s in zip(texts, share)])
             if keep.any():
