@@ -635,3 +635,14 @@ def test_music_alone_is_only_ever_a_whole_dance():
     assert prompt_share(clip(stratum="cmu:dance"), 0.5) == 0.5
     assert prompt_share(clip(content="dance-short", legs_held=True), 0.0) == 1.0
     assert "dance_prompt" in recipe(TrainOptions(stage="utt", data="d", out="o"))  # a bundle says its share
+
+
+def test_music_windows_are_prompted_at_their_share():
+    from ude_research.train.utt_stage import prompted
+
+    n = 4000
+    texts, shares = ["t"] * n + [""], [0.25] * n + [1.0]
+    keep = prompted(texts, shares, np.random.default_rng(0))
+    assert abs(keep[:n].mean() - 0.25) < 0.03 and not keep[n]  # a window without text is never prompted
+    assert prompted(["t", "t"], [1.0, 0.0], np.random.default_rng(0)).tolist() == [True, False]
+    assert prompted(["t", "t"], [1.0, 0.99], None).tolist() == [True, False]  # validation: whole shares only

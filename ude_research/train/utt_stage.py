@@ -52,6 +52,12 @@ def prompt_share(clip, dance_share: float) -> float:
     return dance_share if is_dance(clip) and not clip.tags.get("legs_held", False) else 1.0
 
 
+def prompted(texts: list[str], shares: list[float], rng) -> np.ndarray:
+    """Which music windows carry their text as prompt: those with one, each with its clip's
+    share; without rng (validation) only those whose share is whole."""
+    return np.array([bool(t) and (s == 1.0 or (rng is not None and rng.random() < s)) for t, s in zip(texts, shares)])
+
+
 class TextCache:
     """Frozen text encoder outputs per distinct string (fp16 on the CPU)."""
 
@@ -297,12 +303,9 @@ class UTTStage:
             extra["beats"] = beats.to(dev)
         if cfg.utt.audio_prompt and self.texts is not None:
             texts = self._texts(spans, rng)
-            share = [prompt_share(ds.clips[ci], self.run.opts.dance_prompt) for ci in clip_ids]
-            if rng is None:  # validation, whatever the option: walks and runs prompted, dance not
-                keep = np.array([bool(t) and prompt_share(ds.clips[ci], 0.0) == 1.0
-                                 for t, ci in zip(texts, clip_ids)])
-            else:
-                keep = np.array([bool(t) and (s == 1.0 or rng.random() < s) for t, s in zip(texts, share)])
+            # validation prompts walks and runs, never a dance, whatever --dance-prompt says
+            dance_share = self.run.opts.dance_prompt if rng is not None else 0.0
+            keep = prompted(texts, [prompt_share(ds.clips[ci], dance_share) for ci in clip_ids], rng)
             if keep.any():
                 filler = next(t for t, k in zip(texts, keep) if k)  # rows without a prompt weigh 0
                 texts = [t or filler for t in texts]
