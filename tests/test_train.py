@@ -646,3 +646,43 @@ def test_music_windows_are_prompted_at_their_share():
     assert abs(keep[:n].mean() - 0.25) < 0.03 and not keep[n]  # a window without text is never prompted
     assert prompted(["t", "t"], [1.0, 0.0], np.random.default_rng(0)).tolist() == [True, False]
     assert prompted(["t", "t"], [1.0, 0.99], None).tolist() == [True, False]  # validation: whole shares only
+
+
+def test_hold_music_learns_the_init_bundles_own_music_alone(trained, data, minilm, tmp_path):
+    """--hold-music: music steps log the KL to the --init bundle's MATE + UTT, which is that
+    bundle (nothing to learn at the first step), and which a fine-tune then pulls against."""
+    out, _ = trained
+    ft = tmp_path / "ft"
+    shutil.copytree(out, ft, ignore=shutil.ignore_patterns("utt*", "mate*", "train"))
+    kw = dict(audio_ratio=1.0, audio_batch=2, adv=False, log_every=1, val_every=0, text_encoder=minilm,
+              hold_music=1.0, init=str(out))
+    T.train(opts("utt", data, ft, steps=1, warmup=1, lr=1e-12, **kw))
+    (first,) = rows(ft / "train" / "utt" / "log.csv")
+    assert float(first["hold"]) == pytest.approx(0.0, abs=1e-5)
+    T.train(opts("utt", data, ft, steps=6, warmup=1, lr=3e-2, fresh=True, **kw))
+    later = [float(r["hold"]) for r in rows(ft / "train" / "utt" / "log.csv")]
+    assert len(later) == 6 and later[-1] > 1e-3
+    assert json.loads((ft / "train" / "utt" / "state.json").read_text())["recipe"]["hold_music"] == 1.0
+    with pytest.raises(UDEError, match="give --init"):
+        T.train(opts("utt", data, ft, steps=1, fresh=True, **{**kw, "init": None}))
+    with pytest.raises(UDEError, match="--hold-music is a weight of at least 0, got -1"):
+        T.train(opts("utt", tmp_path / "no-data", ft, hold_music=-1.0))
+
+
+def test_kl_to_teacher_is_zero_on_its_own_logits_and_counts_only_the_mask():
+    from ude_research.train.hold import kl_to_teacher, take_rows
+
+    g = torch.Generator().manual_seed(0)
+    a, b = torch.randn(2, 5, 7, generator=g), torch.randn(2, 5, 7, generator=g)
+    mask = torch.zeros(2, 5, dtype=torch.bool)
+    mask[0, :3] = True
+    assert float(kl_to_teacher(a, a, mask)) == pytest.approx(0.0, abs=1e-6)
+    want = torch.nn.functional.kl_div(a[mask].log_softmax(-1), b[mask].log_softmax(-1), log_target=True,
+                                      reduction="batchmean")
+    assert float(kl_to_teacher(a, b, mask)) == pytest.approx(float(want), rel=1e-5)
+    b[1] += 100.0  # outside the mask
+    assert float(kl_to_teacher(a, b, mask)) == pytest.approx(float(want), rel=1e-5)
+    rows_ = torch.tensor([1])
+    assert take_rows(None, rows_) is None
+    got = take_rows((a, mask), rows_)
+    assert torch.equal(got[0], a[1:]) and torch.equal(got[1], mask[1:])

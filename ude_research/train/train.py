@@ -79,6 +79,8 @@ def train(opts: TrainOptions) -> dict:
     for name in ("audio_ratio", "self_retrieval", "token_noise", "music_token_noise", "dance_prompt"):
         if getattr(opts, name) is not None and not 0 <= getattr(opts, name) <= 1:
             raise UDEError(f"--{name.replace('_', '-')} is a share from 0 to 1, got {getattr(opts, name)}")
+    if opts.hold_music < 0:
+        raise UDEError(f"--hold-music is a weight of at least 0, got {opts.hold_music}")
     if opts.schedule not in ("cosine", "step", "constant"):
         raise UDEError(f"--schedule must be cosine, step or constant, got {opts.schedule!r}")
     if opts.threads:
@@ -241,6 +243,10 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--dance-prompt", type=float, default=0.5, metavar="SHARE",
                    help="utt, a config with music prompts: share of the dance music windows that carry "
                         "their clip's text; the rest teach music alone (default 0.5)")
+    p.add_argument("--hold-music", type=float, default=0.0, metavar="WEIGHT",
+                   help="utt, with --init: music windows without a prompt also learn the --init bundle's "
+                        "own next-token distribution (KL at this weight), so a fine-tune keeps what music "
+                        "alone made (default 0: off)")
     p.add_argument("--grad-clip", type=float, default=1.0)
     p.add_argument("--weight-decay", type=float, default=0.01)
     p.add_argument("--text-weights", help="CLIP ViT-B/32 weights, for a config with the CLIP text encoder")

@@ -22,7 +22,9 @@ With the UTT's additions switched on in the config:
 
 With `--beat-weight`, music steps also learn to slow on the beats (beat_loss.py). With
 `--token-noise`, the history the UTT is fed is partly random codes (tokens.corrupt_tokens);
-`--music-token-noise` sets that rate for the music windows on their own.
+`--music-token-noise` sets that rate for the music windows on their own. With
+`--hold-music`, music windows without a prompt also learn the --init bundle's own output
+(hold.py).
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ import numpy as np
 from ude_core.errors import UDEError
 from ude_research.data.dataset import is_dance, stratum_weights
 from ude_research.train.foot_loss import motion_norm
+from ude_research.train.hold import kl_to_teacher, load_teacher, take_rows
 from ude_research.train.run import make_optimizer, optimizer_step
 from ude_research.train.tokens import TokenData, corrupt_tokens, pick_rows, token_batch
 
@@ -179,6 +182,8 @@ class UTTStage:
         if self.beat_weight > 0 and cfg.frame_dim != 147:
             raise UDEError(f"--beat-weight needs the rot6d layout (147 channels), the config has {cfg.frame_dim}")
         self.norm = motion_norm(run)
+        self.hold = run.opts.hold_music if self.pools["train", "audio"] else 0.0
+        self.teacher = load_teacher(run, generator_module) if self.hold > 0 else None
         self.adv = run.opts.adv and cfg.utt.adv_weight > 0
         self.adv_start = run.opts.adv_start if run.opts.adv_start is not None else run.opts.steps // 5
         self.used_adv = False
@@ -353,6 +358,11 @@ class UTTStage:
         acc = (logits.argmax(-1) == tokens)[tmask].float().mean()
         out = {f"ce_{modality}": ce, f"acc_{modality}": acc}
         loss = ce
+        if modality == "audio" and self.teacher is not None:
+            hold = self._hold(feats, fmask, tokens, tmask, extra, logits)
+            if hold is not None:
+                loss = loss + self.hold * hold
+                out["hold"] = hold
         adv = self.adv and step >= self.adv_start
         beat = modality == "audio" and self.beat_weight > 0
         if adv or beat:
@@ -389,6 +399,19 @@ class UTTStage:
             out["adv_d"] = d_loss
         out["loss"] = loss
         return out
+
+    def _hold(self, feats, fmask, tokens, tmask, extra, logits):
+        """KL to the teacher on the music windows without a prompt (None when all have one)."""
+        import torch
+
+        alone = extra["prompt"][2][:, 0] == 0 if "prompt" in extra else torch.ones(len(tokens), dtype=torch.bool)
+        rows = alone.nonzero().squeeze(1).to(tokens.device)
+        if len(rows) == 0:
+            return None
+        with torch.no_grad():
+            _, taught = self.teacher(feats[rows], fmask[rows], "audio", tokens[rows],
+                                     **{k: take_rows(v, rows) for k, v in extra.items()})
+        return kl_to_teacher(logits[rows], taught, tmask[rows])
 
     def log_extra(self) -> dict:
         return {}
