@@ -686,3 +686,39 @@ def test_kl_to_teacher_is_zero_on_its_own_logits_and_counts_only_the_mask():
     assert take_rows(None, rows_) is None
     got = take_rows((a, mask), rows_)
     assert torch.equal(got[0], a[1:]) and torch.equal(got[1], mask[1:])
+
+
+def test_hold_music_takes_only_the_music_windows_without_a_prompt(trained, data, minilm, tmp_path, monkeypatch):
+    """With music prompts, the teacher judges the windows that carry none (the synthetic
+    walks to music always carry their text; clip 2 has none), and each step's KL covers
+    exactly those."""
+    from ude_research.train import utt_stage
+
+    out, _ = trained
+    cfg = tiny_config()
+    cfg = dataclasses.replace(cfg, utt=dataclasses.replace(cfg.utt, audio_prompt=True))
+    first = tmp_path / "first"
+    shutil.copytree(out, first, ignore=shutil.ignore_patterns("utt*", "mate*", "train", "config.json"))
+    (first / "config.json").write_text(json.dumps({"format": "ude-bundle", "format_version": 1,
+                                                   "config": cfg.to_dict()}))
+    # some text steps: a run on music alone loads no text encoder, so no window has a prompt
+    kw = dict(audio_ratio=0.8, audio_batch=4, adv=False, val_every=0, text_encoder=minilm)
+    T.train(opts("utt", data, first, init=str(out), steps=1, **kw))
+
+    unprompted, judged = [], []
+    real_condition, real_kl = utt_stage.UTTStage.condition, utt_stage.kl_to_teacher
+
+    def condition(self, modality, rows, spans, rng):
+        feats, mask, extra = real_condition(self, modality, rows, spans, rng)
+        if modality == "audio":
+            weight = extra["prompt"][2][:, 0] if "prompt" in extra else torch.zeros(len(rows))
+            unprompted.append(int((weight == 0).sum()))
+        return feats, mask, extra
+
+    monkeypatch.setattr(utt_stage.UTTStage, "condition", condition)
+    monkeypatch.setattr(utt_stage, "kl_to_teacher", lambda logits, *a: judged.append(len(logits)) or real_kl(logits, *a))
+    second = tmp_path / "second"
+    shutil.copytree(first, second, ignore=shutil.ignore_patterns("train"))
+    T.train(opts("utt", data, second, init=str(first), steps=10, hold_music=1.0, **kw))
+    assert any(unprompted) and any(n < 4 for n in unprompted)  # both kinds of window were drawn
+    assert judged == [n for n in unprompted if n]
