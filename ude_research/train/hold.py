@@ -14,7 +14,8 @@ from ude_core.errors import UDEError
 
 
 def load_teacher(run, generator_module):
-    """The --init bundle's MATE + UTT, frozen and in eval mode, as one generator module."""
+    """The --init bundle's MATE + UTT, frozen and in eval mode, as one generator module
+    (`generator_module` is utt_stage's, passed in since utt_stage imports this module)."""
     from pathlib import Path
 
     from ude_core.models.bundle import _read_safetensors, build_module
