@@ -665,6 +665,13 @@ def test_hold_music_learns_the_init_bundles_own_music_alone(trained, data, minil
     assert json.loads((ft / "train" / "utt" / "state.json").read_text())["recipe"]["hold_music"] == 1.0
     with pytest.raises(UDEError, match="give --init"):
         T.train(opts("utt", data, ft, steps=1, fresh=True, **{**kw, "init": None}))
+    from ude_core.models.bundle import init_bundle
+
+    other = tiny_config()
+    init_bundle(tmp_path / "other", dataclasses.replace(other, utt=dataclasses.replace(other.utt, width=64)),
+                modules=("mate", "utt"))
+    with pytest.raises(UDEError, match="another MATE or UTT"):
+        T.train(opts("utt", data, ft, steps=1, fresh=True, **{**kw, "init": str(tmp_path / "other")}))
     with pytest.raises(UDEError, match="--hold-music is a weight of at least 0, got -1"):
         T.train(opts("utt", tmp_path / "no-data", ft, hold_music=-1.0))
 

@@ -16,25 +16,21 @@ from ude_core.errors import UDEError
 def load_teacher(run, generator_module):
     """The --init bundle's MATE + UTT, frozen and in eval mode, as one generator module
     (`generator_module` is utt_stage's, passed in since utt_stage imports this module)."""
-    from pathlib import Path
-
-    from ude_core.models.bundle import _read_safetensors, build_module
+    from ude_core.models.bundle import load_bundle
 
     if not run.opts.init:
         raise UDEError("--hold-music keeps what the --init bundle's music alone makes: give --init BUNDLE")
-    cfg, modules = run.cfg, {}
-    for name in ("mate", "utt"):
-        file = Path(run.opts.init) / f"{name}.safetensors"
-        if not file.is_file():
-            raise UDEError(f"--hold-music: --init bundle {run.opts.init} has no {name}")
-        m = build_module(name, cfg)
-        have, given = m.state_dict(), _read_safetensors(file)
-        # a teacher with tensors at their random start would teach noise: every one must fit
-        if set(have) != set(given) or any(given[k].shape != have[k].shape for k in have):
-            raise UDEError(f"--hold-music: {file} does not fit this config (the teacher must be the same model)")
-        m.load_state_dict(given)
-        modules[name] = m.to(run.dist.device).eval().requires_grad_(False)
-    return generator_module(modules["mate"], modules["utt"], cfg.audio_per_token).eval()
+    teacher = load_bundle(run.opts.init, only=("mate", "utt"), device=run.dist.device)
+    if teacher.missing:
+        raise UDEError(f"--hold-music: --init bundle {run.opts.init} has no {teacher.missing[0]}")
+    # the teacher hears the same condition as the student: the same MATE, UTT and codes
+    cfg = run.cfg
+    if (teacher.config.mate, teacher.config.utt, teacher.config.codebook_size) != \
+            (cfg.mate, cfg.utt, cfg.codebook_size):
+        raise UDEError(f"--hold-music: --init bundle {run.opts.init} has another MATE or UTT than this config "
+                       "(the teacher must be the same model)")
+    mate, utt = (teacher.modules[k].requires_grad_(False) for k in ("mate", "utt"))
+    return generator_module(mate, utt, cfg.audio_per_token).eval()
 
 
 def take_rows(value, rows):
