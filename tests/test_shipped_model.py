@@ -6,10 +6,10 @@ on any machine and tight enough that an untrained model (`ude init`) fails them;
 checks both. SMPL joints: 0 pelvis, 16/17 left/right shoulder, 20/21 left/right wrist;
 Y up, metres, the motion starts facing +Z.
 
-Measured on the shipped model (4 s, 12 samples of each): a walk travels 1.08-1.39 m/s
-forwards; a right-hand wave holds the right wrist over the shoulder in 86-92 % of the
-frames and the pelvis within 0.06 m; a song moves the joints about the pelvis at
-0.35-0.91 m/s.
+Measured on the shipped model (4 s, 12 samples of each): a walk travels 1.09-1.39 m/s
+forwards; a right-hand wave holds the right wrist over the shoulder in 84-90 % of the
+frames and the pelvis within 0.05 m; a song moves the joints about the pelvis at
+0.24-0.93 m/s.
 The untrained model slides at ~12 m/s with the pelvis 0.2 m above the floor and the body
 frozen (0.02 m/s about the pelvis).
 """
