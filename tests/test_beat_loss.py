@@ -43,9 +43,9 @@ def test_ratio_is_one_for_a_steady_glide_and_low_for_a_pulse_on_the_beats():
     r, scored = beat_ratio(steady, beats_mask(), valid)
     assert scored.item() and r.item() == pytest.approx(1.0, abs=1e-4)
     r, _ = beat_ratio(on, beats_mask(), valid)
-    assert r.item() < 0.4
+    assert r.item() < 0.6  # against the frames around the beats, not the whole window
     r, _ = beat_ratio(on, beats_mask(BEATS[:-1] + 5), valid)  # slowing between the beats
-    assert r.item() > 1.5
+    assert r.item() > 1.3
     _, scored = beat_ratio(on, beats_mask(BEATS[:1]), valid)  # one beat: not scored
     assert not scored.item()
 
@@ -64,7 +64,7 @@ def test_loss_is_zero_when_as_bound_as_the_real_window_and_its_gradient_slows_th
     assert same["beat"].item() == pytest.approx(0.0, abs=1e-5)
     fake = features(glide(np.full(T, 0.03)), mean, std).requires_grad_()
     terms = beat_loss(fake, real, beats_mask(), valid, mean, std)
-    assert terms["beat_ratio"].item() == pytest.approx(1.0, abs=1e-3) and terms["beat_ratio_real"].item() < 0.4
+    assert terms["beat_ratio"].item() == pytest.approx(1.0, abs=1e-3) and terms["beat_ratio_real"].item() < 0.6
     terms["beat"].backward()
     stepped = (fake - 0.5 * fake.grad / fake.grad.norm()).detach()
     after = beat_loss(stepped, real, beats_mask(), valid, mean, std)
@@ -81,4 +81,4 @@ def test_frames_past_the_window_do_not_count():
     beats = beats_mask(np.concatenate([BEATS[:4], [T - 1]]))
     a, _ = beat_ratio(torch.from_numpy(glide(speed).joints()).float()[None], beats, valid)
     b, _ = beat_ratio(torch.from_numpy(glide(wild).joints()).float()[None], beats, valid)
-    assert a.item() == pytest.approx(b.item(), abs=1e-5) and a.item() < 0.5
+    assert a.item() == pytest.approx(b.item(), abs=1e-5) and a.item() < 0.6

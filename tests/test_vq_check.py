@@ -38,6 +38,24 @@ def test_run_measures_every_window_of_the_chosen_splits(tmp_path, monkeypatch):
     assert set(out["labels"]) == {"synthetic"} and np.isfinite(out["limb_ratio_mean_of_labels"])
     assert "all windows" in vc.table(out)
     # a VQ that gave the frames back unchanged keeps every speed and measure
-    monkeypatch.setattr(vc, "round_trip", lambda vq, frames, mean, std: (frames, np.arange(len(frames) // 4)))
+    monkeypatch.setattr(vc, "round_trip",
+                        lambda vq, frames, mean, std, beats=None: (frames, np.arange(len(frames) // 4)))
     exact = vc.run(data.root, tmp_path / "m", splits=("test",), window_seconds=2.0)
     assert exact["limb_ratio_mean_of_labels"] == 1.0 and exact["pooled"]["repeated_tokens"] == 0.0
+    # ... and every beat: its music pairs score as the real ones, whatever that score is
+    b = exact["beats"]["walk_run"] if exact["beats"]["walk_run"]["windows"] else exact["beats"]["dance"]
+    assert b["windows"] == sum(len(vc.windows(c.length, 40, 4)) for c in data.split("test", audio=True))
+    assert b["bas_vq"] == b["bas_real"] and b["vq_over_random"] == b["real_over_random"]
+
+
+def test_real_motion_on_the_beat_scores_above_its_random_control(tmp_path, monkeypatch):
+    """The dataset's music clips slow on their music's beats: real BAS well above random,
+    and a decoder that smears the timing (here: the frames shifted by 6 frames, 0.3 s) falls back."""
+    data = write_dataset(tmp_path / "ds")
+    init_bundle(tmp_path / "m", tiny_config(), seed=0)
+    monkeypatch.setattr(vc, "round_trip",
+                        lambda vq, frames, mean, std, beats=None: (np.roll(frames, 6, axis=0), np.arange(len(frames) // 4)))
+    out = vc.run(data.root, tmp_path / "m", splits=("test",), window_seconds=4.0)
+    b = [v for v in out["beats"].values() if v["windows"]][0]
+    assert b["real_over_random"] > 1.5 and b["vq_over_random"] < b["real_over_random"] - 0.3
+    assert "music pairs" in vc.table(out)

@@ -350,9 +350,10 @@ class UDEPipeline:
         return dict(kw, prompt=glob, prompt_weight=weight)
 
     # --- decoding -----------------------------------------------------------------------
-    def _decode(self, tokens, ctx: _Context):
+    def _decode(self, tokens, ctx: _Context, beats=None):
         """Tokens (B, N) -> normalised frames (B, 4N, D), window by window with cross-fades,
-        because both decoders were trained on 8 s windows."""
+        because both decoders were trained on 8 s windows; `beats` (1, 4N, beat_dims) for
+        a decoder that hears them (_decoder_beats)."""
         import torch
 
         win = self.config.window_tokens
@@ -365,7 +366,8 @@ class UDEPipeline:
         for i, s in enumerate(starts):
             ctx.check()
             ctx.progress("decoding", i / len(starts))
-            piece = self._decode_window(tokens[:, s:s + win], ctx)
+            part = None if beats is None else beats[:, s * d:(s + win) * d].expand(tokens.shape[0], -1, -1)
+            piece = self._decode_window(tokens[:, s:s + win], ctx, part)
             ramp = torch.ones(piece.shape[1])
             fade = overlap * d
             if s > 0:
@@ -378,25 +380,43 @@ class UDEPipeline:
             weight[s * d:s * d + piece.shape[1]] += ramp
         return out / weight[None, :, None]
 
-    def _decode_window(self, tokens, ctx: _Context):
+    def _decode_window(self, tokens, ctx: _Context, beats=None):
         import torch
 
         o = ctx.options
         with torch.inference_mode():
             if o.decoder == "vq":
-                return self.bundle.vq.decode(tokens)
+                return self.bundle.vq.decode(tokens, beats)
             dmd, diffusion = self.bundle.dmd, self.bundle.diffusion()
             shape = (tokens.shape[0], tokens.shape[1] * self.config.downsample, self.config.frame_dim)
             common = dict(generator=ctx.generator, cancel=ctx.cancel)
             if self.config.dmd.vq_root:
                 root = torch.zeros(self.config.frame_dim, dtype=torch.bool)
                 root[:feats.ROOT_CHANNELS] = True
-                common["known"] = (self.bundle.vq.decode(tokens), root)
+                common["known"] = (self.bundle.vq.decode(tokens, beats), root)
             # no steps asked for: the model's own sampler; all steps asked for: full DDPM
             steps = o.steps or self.config.dmd.sample_steps
             if steps >= diffusion.num_steps or (o.steps is None and self.config.dmd.sampler == "ddpm"):
                 return diffusion.ddpm_sample(dmd.denoiser(tokens), shape, **common)
             return diffusion.ddim_sample(dmd.denoiser(tokens), shape, steps=steps, **common)
+
+    def _decoder_beats(self, plans: Sequence[SegmentPlan]):
+        """(1, frames, beat_dims) for a VQ decoder that hears the beats, else None: on a
+        music segment the beats of the music its tokens were drawn to (stretched as the
+        UTT heard it, so they sit on the token frames), zeros on a text segment."""
+        import torch
+
+        from ..conditions.audio import BEAT_COLUMN
+        from ..models.vq import frame_beats
+
+        dims, d = self.config.vq.beat_dims, self.config.downsample
+        if not dims:
+            return None
+        per_frame = self.config.audio_fps / self.config.fps
+        parts = [np.zeros((p.tokens * d, dims), np.float32) if p.raw is None
+                 else frame_beats(np.flatnonzero(p.raw[:, BEAT_COLUMN] > 0.5) / per_frame, p.tokens * d)
+                 for p in plans]
+        return torch.from_numpy(np.concatenate(parts))[None]
 
     # --- the whole job ------------------------------------------------------------------
     def generate(self, segments: Sequence[Segment], options: Options | None = None,
@@ -519,7 +539,8 @@ class UDEPipeline:
 
         o, d = ctx.options, self.config.downsample
         own = replace(ctx, generator=torch.Generator().manual_seed(decode_seed(o.seed, take)))
-        frames = self._decode(torch.as_tensor(np.asarray(tokens, dtype=np.int64))[None], own)
+        frames = self._decode(torch.as_tensor(np.asarray(tokens, dtype=np.int64))[None], own,
+                              self._decoder_beats(plans))
         ctx.progress("decoding", 1.0)
         m = self._motions(frames)[0]
         spans, first = [], 0  # (first frame, end frame, output frames, sync) per segment

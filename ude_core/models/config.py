@@ -31,6 +31,7 @@ from dataclasses import dataclass, field
 from ..errors import UDEError, unknown_keys
 
 MAX_DRAFTS = 16  # each draft is sampled, so the UTT's time grows with them
+FRAME_BEAT_DIMS = 4  # the columns of vq.frame_beats, what a beat-hearing decoder takes per frame
 
 
 @dataclass
@@ -48,6 +49,7 @@ class VQConfig:
     root_weight: float = 1.0   # weight of the first 3 channels (the root) in both terms; see vq.py
     restart_pool: int = 4096   # recent encoder outputs kept to revive dead codes
     dropout: float = 0.0
+    beat_dims: int = 0         # music beat features per frame the decoder hears (vq.FRAME_BEAT_DIMS; 0: none)
 
 
 @dataclass
@@ -183,6 +185,8 @@ class UDEConfig:
             need(getattr(sub, width) % getattr(sub, heads) == 0,
                  f"{type(sub).__name__}.{width} is not divisible by its {heads}")
         need(self.vq.codebook_size >= 2, "codebook_size must be at least 2")
+        need(self.vq.beat_dims in (0, FRAME_BEAT_DIMS),
+             f"vq.beat_dims must be 0 (no beats) or {FRAME_BEAT_DIMS}, got {self.vq.beat_dims}")
         for sub in ("vq", "dmd"):
             w = getattr(self, sub).root_weight
             need(w > 0, f"{sub}.root_weight must be positive, got {w}")

@@ -5,6 +5,13 @@ Encoder: input conv, then per 2x of downsampling a stride-2 Conv1d(kernel 4) fol
 residual blocks. Decoder (as the authors' release): residual blocks, per 2x a nearest
 upsample + conv, a small transformer for long-range coherence, a linear read-out.
 
+A decoder with `beat_dims` also hears the music's beats, frame by frame (`frame_beats`),
+added to its frames before the transformer. A token spans 0.2 s, and decoded from tokens
+alone the body's slowest moments drift off the beat by a frame or two: real dance
+pairs, encoded and decoded, score no better than random beats on the Beat Align Score
+(50 ms wide). Told where the beats fall, the decoder puts those moments on them. Text
+frames get zeros, so a beat-hearing decoder renders them as before.
+
 Codebook upkeep: dead-code restart rather than EMA. The codebook stays an ordinary
 parameter trained by the codebook loss (the paper's Eq. 2), and in training mode the
 quantizer counts code usage and keeps a pool of recent encoder outputs. The training
@@ -22,8 +29,36 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from .config import VQConfig
+import numpy as np
+
+from .config import FRAME_BEAT_DIMS, VQConfig
 from ..motion.features import channel_weights
+
+
+def frame_beats(beat_frames, frames: int) -> np.ndarray:
+    """Music beat times in motion frames (fractional; sorted) -> (frames, FRAME_BEAT_DIMS)
+    features per motion frame: sin and cos of the beat phase, a bump exp(-d^2 / 2) of the
+    signed distance d (frames) to the nearest beat, and d times that bump, which says on
+    which side of the frame the beat lies. The phase runs on one median interval beyond the
+    first and last beat; fewer than two beats give zeros (no beat to follow)."""
+    out = np.zeros((frames, FRAME_BEAT_DIMS), np.float32)
+    beats = np.asarray(beat_frames, np.float64).reshape(-1)
+    if len(beats) < 2 or frames < 1:
+        return out
+    period = float(np.median(np.diff(beats)))
+    if period <= 0:
+        return out
+    reach = np.arange(1, int(frames / period) + 3)
+    ext = np.concatenate([beats[0] - period * reach[::-1], beats, beats[-1] + period * reach])
+    t = np.arange(frames, dtype=np.float64)
+    j = np.clip(np.searchsorted(ext, t, side="right"), 1, len(ext) - 1) - 1
+    phase = (t - ext[j]) / (ext[j + 1] - ext[j])
+    near = np.clip(np.searchsorted(beats, t), 1, len(beats) - 1)
+    d = np.where(t - beats[near - 1] < beats[near] - t, t - beats[near - 1], t - beats[near])
+    bump = np.exp(-d ** 2 / 2.0)
+    out[:, 0], out[:, 1] = np.sin(2 * np.pi * phase), np.cos(2 * np.pi * phase)
+    out[:, 2], out[:, 3] = bump, np.clip(d, -2.0, 2.0) * bump
+    return out
 
 
 class ResBlock(nn.Module):
@@ -73,9 +108,22 @@ class Decoder(nn.Module):
                             if cfg.dec_layers > 0 else nn.Identity())
         self.ln = nn.LayerNorm(w)
         self.out = nn.Linear(w, frame_dim)
+        self.beats = None
+        if cfg.beat_dims:
+            # zero at first: a decoder fine-tuned to hear beats starts as the one it was
+            self.beats = nn.Linear(cfg.beat_dims, w)
+            nn.init.zeros_(self.beats.weight)
+            nn.init.zeros_(self.beats.bias)
 
-    def forward(self, q):  # (B, N, code_dim) -> (B, 4N, D)
+    def forward(self, q, beats=None):  # (B, N, code_dim), (B, 4N, beat_dims) or None -> (B, 4N, D)
         h = self.convs(q.transpose(1, 2)).transpose(1, 2)
+        if self.beats is not None and beats is None:
+            h = h + self.beats.bias  # no music: what zeros give, as the decoder learnt text
+        elif self.beats is not None:
+            if beats.shape[:2] != h.shape[:2] or beats.shape[2] != self.beats.in_features:
+                raise ValueError(f"decoder beats must be (B, {h.shape[1]}, {self.beats.in_features}), "
+                                 f"got {tuple(beats.shape)}")
+            h = h + self.beats(beats.to(h))
         return self.out(self.ln(self.transformer(h)))
 
 
@@ -190,24 +238,25 @@ class VQVAE(nn.Module):
         """Motion (B, T, D) -> code indices (B, T/4)."""
         return self.quantizer.nearest(self.embed(x))
 
-    def decode(self, idx):
-        """Code indices (B, N) -> motion (B, 4N, D)."""
+    def decode(self, idx, beats=None):
+        """Code indices (B, N) -> motion (B, 4N, D); `beats` (B, 4N, beat_dims) from
+        frame_beats, for a decoder that hears them (ignored by one that does not)."""
         if idx.dim() != 2 or idx.shape[1] == 0:
             raise ValueError(f"VQ decode expects token indices (B, N>0), got {tuple(idx.shape)}")
         if int(idx.min()) < 0 or int(idx.max()) >= self.codebook_size:
             raise ValueError(f"motion token out of range 0..{self.codebook_size - 1}")
-        return self.decoder(F.embedding(idx, self.quantizer.codebook))
+        return self.decoder(F.embedding(idx, self.quantizer.codebook), beats)
 
-    def decode_soft(self, probs):
+    def decode_soft(self, probs, beats=None):
         """Code probabilities (B, N, K) -> motion: the decoder sees the expected code
         vector, so gradients reach whatever produced `probs` (the adversarial path)."""
-        return self.decoder(probs @ self.quantizer.codebook)
+        return self.decoder(probs @ self.quantizer.codebook, beats)
 
-    def forward(self, x):
+    def forward(self, x, beats=None):
         """-> (reconstruction, losses, indices); losses['loss'] is the total to minimise."""
         e = self.embed(x)
         q, idx, losses = self.quantizer(e)
-        recon = self.decoder(q)
+        recon = self.decoder(q, beats)
         w = self.channel_weights
         losses["rec"] = ((recon - x) ** 2 * w).mean()
         losses["vel"] = (((recon[:, 1:] - recon[:, :-1]) - (x[:, 1:] - x[:, :-1])) ** 2 * w).mean() \

@@ -53,6 +53,7 @@ class Batch:
     lengths: np.ndarray  # (B,) valid frames, multiples of 4
     texts: list[str]
     clips: list[Clip] = field(default_factory=list)
+    starts: list[int] = field(default_factory=list)  # each window's first frame in its clip
 
     def mask(self) -> np.ndarray:
         return np.arange(self.motion.shape[1])[None] < self.lengths[:, None]
@@ -139,6 +140,15 @@ class MotionDataset:
             raise UDEError(f"clip {clip.name} has no music")
         return np.asarray(self.audio[clip.audio_start:clip.audio_start + clip.length * AUDIO_PER_FRAME])
 
+    def window_beats(self, clip: Clip, start: int, frames: int) -> np.ndarray:
+        """The music beats of `frames` motion frames of a music clip from `start`, in motion
+        frames from the window's start (fractional: the audio runs at 3 frames per frame)."""
+        from ude_core.conditions.audio import BEAT_COLUMN
+
+        a = clip.audio_start + start * AUDIO_PER_FRAME
+        column = np.asarray(self.audio[a:a + frames * AUDIO_PER_FRAME, BEAT_COLUMN])
+        return np.flatnonzero(column > 0.5) / AUDIO_PER_FRAME
+
     def sample(self, clips: list[Clip], batch: int, frames: int, rng: np.random.Generator,
                p: np.ndarray | None = None) -> Batch:
         """Random windows of at most `frames` frames (whole tokens), one text per clip;
@@ -148,17 +158,18 @@ class MotionDataset:
         picks = [clips[i] for i in draw_clips(len(clips), batch, rng, p)]
         out = np.zeros((batch, frames, self.motion.shape[1]), dtype=np.float32)
         lengths = np.zeros(batch, dtype=np.int64)
-        texts = []
+        texts, starts = [], []
         for i, clip in enumerate(picks):
             n = min(frames, clip.length) // 4 * 4
             if n == 0:
                 raise UDEError(f"clip {clip.name} is shorter than one motion token")
             s = int(rng.integers(0, clip.length - n + 1))
+            starts.append(s)
             window = face_forward(np.asarray(self.motion[clip.start + s:clip.start + s + n]), self.frame_repr)
             out[i, :n] = self.normalise_motion(window)
             lengths[i] = n
             texts.append(clip.texts[int(rng.integers(0, len(clip.texts)))] if clip.texts else "")
-        return Batch(out, lengths, texts, picks)
+        return Batch(out, lengths, texts, picks, starts)
 
 
 def draw_clips(n: int, batch: int, rng: np.random.Generator, p: np.ndarray | None = None) -> np.ndarray:

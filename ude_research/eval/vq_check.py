@@ -19,6 +19,12 @@ windows measured alike, on SMPL-24 joints:
 
 Per content label (or CMU stratum) and pooled over every window; the mean of the labels'
 limb speed ratios is the headline (a label is one kind of motion, whatever its clip count).
+
+Beats: the music pairs of the same splits (originals, not mirrored), windows cut alike,
+real and decoded (given the pair's beats where the decoder hears them, vq.frame_beats),
+each scored with music_check's Beat Align Score against its own music and against as many
+random beats (music_check.random_beat_bas): how close to the beat the tokens let any
+model come. Dances and walks or runs apart.
 Loads only the bundle's VQ and statistics, so a VQ being trained can be checked before
 the other stages exist.
 """
@@ -57,14 +63,15 @@ def label_of(clip) -> str:
     return clip.tags.get("content") or clip.tags.get("stratum") or clip.source
 
 
-def round_trip(vq, frames: np.ndarray, mean: np.ndarray, std: np.ndarray):
-    """Raw frames (T, D) -> (decoded raw frames (T, D), tokens (T/4,))."""
+def round_trip(vq, frames: np.ndarray, mean: np.ndarray, std: np.ndarray, beats=None):
+    """Raw frames (T, D) -> (decoded raw frames (T, D), tokens (T/4,)); `beats` (T,
+    beat_dims) for a decoder that hears them."""
     import torch
 
     x = torch.from_numpy(((frames - mean) / std).astype(np.float32))[None]
     with torch.inference_mode():
         idx = vq.encode(x)
-        rec = vq.decode(idx)[0].numpy()
+        rec = vq.decode(idx, None if beats is None else torch.from_numpy(beats)[None])[0].numpy()
     return rec * std + mean, idx[0].numpy()
 
 
@@ -104,6 +111,42 @@ def summarise(rows: list[dict]) -> dict:
     return out
 
 
+def beat_rows(ds, vq, clips, mean, std, size: int, fps: float) -> dict[str, list[dict]]:
+    """BAS real and decoded, each with its random-beat control, per window of each music
+    pair; keyed "dance" and "walk_run"."""
+    from ude_core.models.vq import frame_beats
+    from ude_core.motion.features import decode
+    from ude_research.data.dataset import is_dance
+    from ude_research.eval.music_check import bas_frames, kinematic_beat_frames, random_beat_bas
+
+    out = {"dance": [], "walk_run": []}
+    for c in clips:
+        frames = ds.clip_features(c)
+        for s, e in windows(len(frames), size, vq.downsample):
+            music = ds.window_beats(c, s, e - s)  # motion frames from s
+            hear = frame_beats(music, e - s) if vq.cfg.beat_dims else None
+            rec, _ = round_trip(vq, frames[s:e], mean, std, hear)
+            row = {}
+            for key, f in (("real", frames[s:e]), ("vq", rec)):
+                j = decode(f, ds.frame_repr, fps=fps).joints().astype(np.float64)
+                beats60 = music * (60.0 / fps)
+                n = int(np.sum(beats60 <= (e - s - 1) * 60.0 / fps))
+                row[key] = bas_frames(kinematic_beat_frames(j, fps), beats60, len(j) * 3 - 2)
+                row[f"{key}_random"] = random_beat_bas(j, fps, n)
+            if row["real"] is not None and row["real_random"] is not None:
+                out["dance" if is_dance(c) else "walk_run"].append(row)
+    return out
+
+
+def beat_summary(rows: list[dict]) -> dict:
+    if not rows:
+        return {"windows": 0}
+    m = {k: float(np.mean([r[k] for r in rows])) for k in ("real", "real_random", "vq", "vq_random")}
+    return {"windows": len(rows), **{f"bas_{k}": round(v, 3) for k, v in m.items()},
+            "real_over_random": round(m["real"] / m["real_random"], 3) if m["real_random"] else None,
+            "vq_over_random": round(m["vq"] / m["vq_random"], 3) if m["vq_random"] else None}
+
+
 def run(data, model=None, splits=("val", "test"), window_seconds: float = 8.0) -> dict:
     from ude_core.inference.pipeline import default_model_dir
     from ude_core.models.bundle import load_bundle
@@ -133,6 +176,8 @@ def run(data, model=None, splits=("val", "test"), window_seconds: float = 8.0) -
             real_j = decode(frames[s:e], ds.frame_repr, fps=cfg.fps).joints().astype(np.float64)
             rec_j = decode(rec, ds.frame_repr, fps=cfg.fps).joints().astype(np.float64)
             by_label.setdefault(label_of(c), []).append(measure_window(real_j, rec_j, tokens, kinds, cfg.fps))
+    pairs = [c for s in splits for c in ds.split(s, audio=True) if not c.tags.get("mirrored")]
+    beats = {k: beat_summary(v) for k, v in beat_rows(ds, vq, pairs, mean, std, size, cfg.fps).items()}
     labels = {k: summarise(v) for k, v in sorted(by_label.items())}
     ratios = [v["limb_ratio"] for v in labels.values() if v["limb_ratio"] is not None]
     pooled = summarise([w for v in by_label.values() for w in v])
@@ -140,7 +185,7 @@ def run(data, model=None, splits=("val", "test"), window_seconds: float = 8.0) -
     return {"model": str(model or "built-in"), "data": str(data), "splits": list(splits),
             "window_seconds": window_seconds, "clips": len(clips),
             "limb_ratio_mean_of_labels": round(float(np.mean(ratios)), 3) if ratios else None,
-            "pooled": pooled, "labels": labels}
+            "pooled": pooled, "labels": labels, "beats": beats, "decoder_hears_beats": bool(cfg.vq.beat_dims)}
 
 
 def table(result: dict) -> str:
@@ -154,6 +199,12 @@ def table(result: dict) -> str:
     lines.append(f"limb speed decoded / real, mean of labels: {result['limb_ratio_mean_of_labels']} "
                  f"({result['clips']} clips of {', '.join(result['splits'])}, windows of "
                  f"{result['window_seconds']} s)")
+    heard = "given the beats" if result.get("decoder_hears_beats") else "from tokens alone"
+    for kind, b in result.get("beats", {}).items():
+        if b["windows"]:
+            lines.append(f"music pairs, {kind}: {b['windows']} windows, BAS real {b['bas_real']:.3f} "
+                         f"({b['real_over_random']:.2f}x random), decoded {heard} {b['bas_vq']:.3f} "
+                         f"({b['vq_over_random']:.2f}x random)")
     return "\n".join(lines)
 
 

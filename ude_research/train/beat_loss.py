@@ -7,16 +7,20 @@ trained on it alone keeps no rhythm of its own (BAS at the random-beat control's
 beat sync off). So on music steps the UTT's sampled tokens (straight-through
 Gumbel-softmax, as the adversarial path) are decoded to joints and scored by
 
-    ratio = mean speed on the beat frames / mean speed on all frames
+    ratio = mean speed on the beat frames / mean speed on the frames around them
 
-which is under 1 when the motion slows on the beats. The loss is how far the generated
-window's ratio lies above the real window's (a hinge): the model is asked to be as bound
-to the beat as the motion it learns from, not to stop dead on every beat.
+(NEAR_BEAT frames either side), which is under 1 when the motion dips on the beats. The
+real dance pairs dip to 0.930 of their speed around the beats (0.977 at random times);
+against the whole window's mean, which an earlier form of this loss used, their ratio is
+0.96-0.99 and a model that keeps no beat already matches it. The loss is how far the
+generated window's ratio lies above the real window's (a hinge): the model is asked to be
+as bound to the beat as the motion it learns from, not to stop dead on every beat.
 """
 
 from __future__ import annotations
 
 MIN_BEATS = 2  # a window with fewer beats (a song's quiet end) says nothing of the beat
+NEAR_BEAT = 3  # frames either side of a beat (0.15 s at 20 fps): a kinematic beat BAS counts lies within
 
 
 def frame_speed(joints):
@@ -38,12 +42,14 @@ def beat_ratio(joints, beats, valid):
     valid (B, T) frames that count -> ((B,) ratio, (B,) True where the window has enough
     beats to be scored)."""
     import torch
+    import torch.nn.functional as F
 
     speed = frame_speed(joints)
-    beats, valid = beats & valid, valid.to(speed.dtype)
+    beats = beats & valid
     b = beats.to(speed.dtype)
+    near = F.max_pool1d(b[:, None], 2 * NEAR_BEAT + 1, stride=1, padding=NEAR_BEAT)[:, 0] * valid.to(speed.dtype)
     on_beat = (speed * b).sum(1) / b.sum(1).clamp_min(1.0)
-    mean = (speed * valid).sum(1) / valid.sum(1).clamp_min(1.0)
+    mean = (speed * near).sum(1) / near.sum(1).clamp_min(1.0)
     scored = (beats.sum(1) >= MIN_BEATS) & (mean > 1e-6)
     return torch.where(scored, on_beat / mean.clamp_min(1e-6), torch.ones_like(mean)), scored
 

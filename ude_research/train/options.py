@@ -10,7 +10,7 @@ STAGE_LR = {"vq": 2e-4, "utt": 2e-4, "dmd": 1e-4}
 VQ_WINDOW = 64
 EXIT_STOPPED = 75  # EX_TEMPFAIL: stopped early with a checkpoint; run again to resume
 COLUMNS = {
-    "vq": ["loss", "rec", "vel", "codebook", "commit", "foot_contact", "foot_vel", "usage", "perplexity",
+    "vq": ["loss", "rec", "vel", "codebook", "commit", "foot_contact", "foot_vel", "speed", "usage", "perplexity",
            "restarted", "val_loss", "val_rec", "val_usage", "val_foot_contact"],
     "utt": ["loss", "ce_text", "acc_text", "ce_audio", "acc_audio", "adv_g", "adv_d", "beat", "beat_ratio",
             "beat_ratio_real", "hold", "val_ce_text", "val_acc_text", "val_ce_audio", "val_acc_audio"],
@@ -56,6 +56,7 @@ class TrainOptions:
     balance: float = 0.0             # clips drawn with weight (clips in their stratum) ** -balance
     decoder_only: bool = False       # vq: train the decoder alone; the encoder and codebook, so the tokens, stay
     foot_weight: float = 0.0         # vq, dmd: the feet's contact and velocity terms (foot_loss.py)
+    speed_weight: float = 0.0        # vq: the joints' mean speed per frame against the real one (vq_stage.py)
     beat_weight: float = 0.0         # utt: music steps' beat loss (beat_loss.py)
     self_retrieval: float = 0.0      # utt: share of retrieved text windows shown their own clip first
     token_noise: float = 0.0         # utt: a window's history swapped for random codes, at rates up to this
@@ -68,7 +69,7 @@ class TrainOptions:
 # it was made and a resume with other ones is pointed out (device, paths, logging are left out).
 RECIPE = ("steps", "batch", "lr", "warmup", "schedule", "window", "seed", "adv", "adv_start",
           "audio_ratio", "audio_batch", "token_stride", "restart_every", "grad_clip",
-          "weight_decay", "init", "balance", "decoder_only", "foot_weight", "beat_weight", "self_retrieval",
+          "weight_decay", "init", "balance", "decoder_only", "foot_weight", "speed_weight", "beat_weight", "self_retrieval",
           "token_noise", "music_token_noise", "dance_prompt", "hold_music")
 
 

@@ -230,6 +230,8 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
                    help="vq: train only the decoder (with --init): the tokens stay, so the utt and dmd stay valid")
     p.add_argument("--foot-weight", type=float, default=0.0,
                    help="vq, dmd: weight of the feet's contact and velocity losses (default 0: off)")
+    p.add_argument("--speed-weight", type=float, default=0.0,
+                   help="vq: weight of the joints' mean speed per frame against the real one (default 0: off)")
     p.add_argument("--beat-weight", type=float, default=0.0,
                    help="utt: weight of the music steps' beat loss, the body slowing on the beats (default 0: off)")
     p.add_argument("--self-retrieval", type=float, default=0.0, metavar="SHARE",

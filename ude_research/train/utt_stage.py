@@ -20,7 +20,8 @@ With the UTT's additions switched on in the config:
   Prompted windows get retrieval by their prompt.
 - `beat_features`: each music slot hears the beat phase of its clip's music.
 
-With `--beat-weight`, music steps also learn to slow on the beats (beat_loss.py). With
+With `--beat-weight`, music steps also learn to slow on the beats (beat_loss.py); a
+decoder that hears the beats (vq.py) is given them there, as at generation. With
 `--token-noise`, the history the UTT is fed is partly random codes (tokens.corrupt_tokens);
 `--music-token-noise` sets that rate for the music windows on their own. With
 `--hold-music`, music windows without a prompt also learn the --init bundle's own output
@@ -335,6 +336,21 @@ class UTTStage:
             out[i, at[at < frames]] = True
         return out.to(self.run.dist.device)
 
+    def _decoder_beats(self, spans, frames: int):
+        """(B, frames, beat_dims) beats of each music window for a decoder that hears them
+        (vq.frame_beats, as generation gives them), else None."""
+        import torch
+
+        from ude_core.models.vq import frame_beats
+
+        dims, d = self.run.cfg.vq.beat_dims, self.run.cfg.downsample
+        if not dims:
+            return None
+        ds, out = self.run.ds, np.zeros((len(spans), frames, dims), np.float32)
+        for i, (ci, start, k) in enumerate(spans):
+            out[i, :k * d] = frame_beats(ds.window_beats(ds.clips[ci], start, k * d), k * d)
+        return torch.from_numpy(out).to(self.run.dist.device)
+
     def train_step(self, step: int, fresh_start: bool) -> dict:
         import torch
         import torch.nn.functional as F
@@ -370,11 +386,12 @@ class UTTStage:
             # padding gets the real tokens on both sides so it tells the discriminator nothing
             probs = F.gumbel_softmax(logits, tau=1.0, hard=True)
             probs = torch.where(tmask[..., None], probs, F.one_hot(tokens, probs.shape[-1]).to(probs))
-            fake = self.vq.decode_soft(probs)
+            heard = self._decoder_beats(spans, probs.shape[1] * run.cfg.downsample) if modality == "audio" else None
+            fake = self.vq.decode_soft(probs, heard)
             with torch.no_grad():
                 # real side through the same decoder: the losses judge token sequences, not
                 # the VQ's reconstruction error, which the UTT cannot change
-                real = self.vq.decode(tokens)
+                real = self.vq.decode(tokens, heard)
         if beat:
             from ude_research.train.beat_loss import beat_loss
 

@@ -4,6 +4,13 @@ With `--foot-weight` the decoder also learns the feet's contact and velocity
 terms (foot_loss.py). `--decoder-only` (with `--init`) trains the decoder alone: the encoder
 and the codebook stay as they were, so every token, and the UTT and DMD trained on them,
 stay valid, and the decoder learns to turn the same tokens into feet that do not slide.
+
+A config whose decoder hears the beats (`vq.beat_dims`, see vq.py) trains it on the
+music pairs' beats: half of each batch is drawn from the music pairs, whose motion the data
+build warped onto their music's beats, with their beats per frame (`frame_beats`); the
+other half from all clips, with none, so text is decoded as before. `--speed-weight` adds
+the joints' mean speed, frame by frame, against the real one (m/s, squared): the curve
+whose minima are the kinematic beats the Beat Align Score looks for.
 """
 
 from __future__ import annotations
@@ -28,6 +35,10 @@ class VQStage:
         if run.window % cfg.downsample or run.window < cfg.downsample:
             raise UDEError(f"--window {run.window} must be a positive multiple of {cfg.downsample} frames")
         self.clips = [c for c in ds.split("train") if c.length >= run.window]
+        self.music = [c for c in self.clips if c.has_audio] if cfg.vq.beat_dims else []
+        if cfg.vq.beat_dims and not self.music:
+            raise UDEError(f"the config's decoder hears beats (vq.beat_dims) but {ds.root} has no music pair "
+                           f"of {run.window} frames to learn them from")
         if not self.clips:
             raise UDEError(f"no training clip in {ds.root} is as long as the {run.window}-frame window; "
                            "use a smaller --window")
@@ -45,6 +56,9 @@ class VQStage:
         self.modules = {"vq": self.vq}
         self.optimizers = {"vq": make_optimizer(self.vq, run.lr, run.opts.weight_decay)}
         self.foot_weight = run.opts.foot_weight
+        self.speed_weight = run.opts.speed_weight
+        if self.speed_weight > 0 and cfg.frame_dim != 147:
+            raise UDEError(f"--speed-weight needs the rot6d layout (147 channels), the config has {cfg.frame_dim}")
         self.norm = motion_norm(run)
         self.counts = torch.zeros(cfg.codebook_size, device=run.dist.device)
         self.restarted = 0
@@ -65,16 +79,37 @@ class VQStage:
         import torch
 
         run = self.run
-        b = run.ds.sample(self.clips, run.opts.batch, run.window, run.rng, self.p)
-        x = torch.from_numpy(b.motion).to(run.dist.device)
-        recon, losses, idx = self.model(x)
+        x, beats = self._batch()
+        recon, losses, idx = self.model(x, beats)
         loss = self._with_feet(recon, x, losses)
+        if self.speed_weight > 0:
+            losses["speed"] = speed_loss(recon, x, *self.norm, self.run.cfg.fps)
+            loss = loss + self.speed_weight * losses["speed"]
         optimizer_step(loss, self.vq, self.optimizers["vq"], run.opts.grad_clip)
         self.counts += torch.bincount(idx.flatten(), minlength=self.counts.numel())
         every = run.opts.restart_every
         if not self.decoder_only and ((fresh_start and step == 0) or (every > 0 and (step + 1) % every == 0)):
             self.restarted += self._restart(step)
         return {k: v for k, v in losses.items() if k in COLUMNS["vq"]}
+
+    def _batch(self):
+        """Normalised windows (B, T, D) on the device, and their beats per frame (B, T,
+        beat_dims) for a decoder that hears them (None otherwise)."""
+        import torch
+
+        from ude_core.models.vq import frame_beats
+
+        run, n = self.run, self.run.opts.batch
+        if not self.music:
+            b = run.ds.sample(self.clips, n, run.window, run.rng, self.p)
+            return torch.from_numpy(b.motion).to(run.dist.device), None
+        rest = run.ds.sample(self.clips, n - n // 2, run.window, run.rng, self.p)
+        music = run.ds.sample(self.music, n // 2, run.window, run.rng)
+        beats = np.zeros((n, run.window, self.run.cfg.vq.beat_dims), np.float32)
+        for i, (clip, start, length) in enumerate(zip(music.clips, music.starts, music.lengths)):
+            beats[len(rest.clips) + i, :length] = frame_beats(run.ds.window_beats(clip, start, length), length)
+        x = np.concatenate([rest.motion, music.motion])
+        return torch.from_numpy(x).to(run.dist.device), torch.from_numpy(beats).to(run.dist.device)
 
     def _with_feet(self, recon, x, losses: dict):
         """The loss to minimise: the VQ's own, plus the feet's terms where the config asks
@@ -144,6 +179,21 @@ class VQStage:
 
     def export(self) -> dict:
         return {"vq": self.vq}
+
+
+def speed_loss(recon, target, mean, std, fps: float):
+    """The joints' mean speed per frame (central differences, m/s), decoded against real,
+    squared and averaged: normalised windows (B, T, 147) and the dataset's (147,) stats."""
+    import torch
+
+    from ude_research.train.foot_loss import joints_from_features
+
+    def speed(j):
+        return (j[:, 2:] - j[:, :-2]).norm(dim=-1).mean(-1) * (fps / 2.0)
+
+    with torch.no_grad():
+        real = speed(joints_from_features(target * std + mean))
+    return ((speed(joints_from_features(recon * std + mean)) - real) ** 2).mean()
 
 
 def histogram_indices(counts):
