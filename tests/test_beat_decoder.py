@@ -91,6 +91,30 @@ def test_pipeline_gives_the_decoder_music_beats_and_text_none(tmp_path, pulse_so
     np.testing.assert_allclose(b[40:], want, atol=1e-6)
 
 
+def test_speed_loss_is_zero_for_the_real_speed_and_sees_a_slower_body():
+    from ude_core.motion.features import encode
+    from ude_core.motion.motion import Motion
+    from ude_research.train.vq_stage import speed_loss
+
+    n = 40
+    t = np.arange(n)[:, None] / 20.0
+    poses = np.zeros((n, 24, 3))
+    poses[:, 16, 2] = 0.8 * np.sin(2 * np.pi * t[:, 0])  # an arm swinging
+    trans = np.zeros((n, 3))
+    trans[:, 1] = 0.9
+    real = torch.from_numpy(encode(Motion(20, trans, poses), "rot6d")).float()[None]
+    still = poses.copy()
+    still[:, 16, 2] *= 0.5  # the same swing, half as wide
+    slow = torch.from_numpy(encode(Motion(20, trans, still), "rot6d")).float()[None]
+    mean, std = torch.zeros(147), torch.ones(147)
+    assert float(speed_loss(real, real, mean, std, 20.0)) < 1e-10
+    slow.requires_grad_(True)
+    loss = speed_loss(slow, real, mean, std, 20.0)
+    assert float(loss.detach()) > 1e-4
+    loss.backward()
+    assert float(slow.grad.abs().sum()) > 0
+
+
 def test_decoder_only_fine_tune_learns_the_beats(tmp_path):
     from safetensors.torch import load_file
 

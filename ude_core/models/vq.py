@@ -10,7 +10,7 @@ added to its frames before the transformer. A token spans 0.2 s, and decoded fro
 alone the body's slowest moments drift off the beat by a frame or two: real dance
 pairs, encoded and decoded, score no better than random beats on the Beat Align Score
 (50 ms wide). Told where the beats fall, the decoder puts those moments on them. Text
-frames get zeros, so a beat-hearing decoder renders them as before.
+frames get zeros (or no beats at all, the same), as in its training.
 
 Codebook upkeep: dead-code restart rather than EMA. The codebook stays an ordinary
 parameter trained by the codebook loss (the paper's Eq. 2), and in training mode the
@@ -25,11 +25,10 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
-
-import numpy as np
 
 from .config import FRAME_BEAT_DIMS, VQConfig
 from ..motion.features import channel_weights

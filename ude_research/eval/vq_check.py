@@ -25,6 +25,7 @@ real and decoded (given the pair's beats where the decoder hears them, vq.frame_
 each scored with music_check's Beat Align Score against its own music and against as many
 random beats (music_check.random_beat_bas): how close to the beat the tokens let any
 model come. Dances and walks or runs apart.
+
 Loads only the bundle's VQ and statistics, so a VQ being trained can be checked before
 the other stages exist.
 """
@@ -117,6 +118,7 @@ def beat_rows(ds, vq, clips, mean, std, size: int, fps: float) -> dict[str, list
     from ude_core.models.vq import frame_beats
     from ude_core.motion.features import decode
     from ude_research.data.dataset import is_dance
+    from ude_core.motion.beats import BAS_FPS, resample_joints
     from ude_research.eval.music_check import bas_frames, kinematic_beat_frames, random_beat_bas
 
     out = {"dance": [], "walk_run": []}
@@ -126,13 +128,13 @@ def beat_rows(ds, vq, clips, mean, std, size: int, fps: float) -> dict[str, list
             music = ds.window_beats(c, s, e - s)  # motion frames from s
             hear = frame_beats(music, e - s) if vq.cfg.beat_dims else None
             rec, _ = round_trip(vq, frames[s:e], mean, std, hear)
+            beats60 = music * (BAS_FPS / fps)
+            count = int(np.sum(beats60 <= (e - s - 1) * BAS_FPS / fps))
             row = {}
             for key, f in (("real", frames[s:e]), ("vq", rec)):
                 j = decode(f, ds.frame_repr, fps=fps).joints().astype(np.float64)
-                beats60 = music * (60.0 / fps)
-                n = int(np.sum(beats60 <= (e - s - 1) * 60.0 / fps))
-                row[key] = bas_frames(kinematic_beat_frames(j, fps), beats60, len(j) * 3 - 2)
-                row[f"{key}_random"] = random_beat_bas(j, fps, n)
+                row[key] = bas_frames(kinematic_beat_frames(j, fps), beats60, len(resample_joints(j, fps, BAS_FPS)))
+                row[f"{key}_random"] = random_beat_bas(j, fps, count)
             if row["real"] is not None and row["real_random"] is not None:
                 out["dance" if is_dance(c) else "walk_run"].append(row)
     return out

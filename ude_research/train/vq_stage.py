@@ -8,7 +8,7 @@ stay valid, and the decoder learns to turn the same tokens into feet that do not
 A config whose decoder hears the beats (`vq.beat_dims`, see vq.py) trains it on the
 music pairs' beats: half of each batch is drawn from the music pairs, whose motion the data
 build warped onto their music's beats, with their beats per frame (`frame_beats`); the
-other half from all clips, with none, so text is decoded as before. `--speed-weight` adds
+other half from all clips, with none, so that it still decodes text, which has none. `--speed-weight` adds
 the joints' mean speed, frame by frame, against the real one (m/s, squared): the curve
 whose minima are the kinematic beats the Beat Align Score looks for.
 """
