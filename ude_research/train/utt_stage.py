@@ -325,14 +325,9 @@ class UTTStage:
         """(B, frames) True on each music window's motion frames nearest a beat of its music."""
         import torch
 
-        from ude_core.conditions.audio import (AUDIO_FRAMES_PER_MOTION_FRAME as PER, BEAT_COLUMN,
-                                               audio_to_motion_frames)
-
-        ds, out = self.run.ds, torch.zeros(len(spans), frames, dtype=torch.bool)
+        ds, d, out = self.run.ds, self.run.cfg.downsample, torch.zeros(len(spans), frames, dtype=torch.bool)
         for i, (ci, start, k) in enumerate(spans):
-            a = ds.clips[ci].audio_start + start * PER
-            column = np.asarray(ds.audio[a:a + k * self.run.cfg.downsample * PER, BEAT_COLUMN])
-            at = audio_to_motion_frames(np.flatnonzero(column > 0.5), self.run.cfg.fps)
+            at = np.rint(ds.window_beats(ds.clips[ci], start, k * d)).astype(np.int64)
             out[i, at[at < frames]] = True
         return out.to(self.run.dist.device)
 

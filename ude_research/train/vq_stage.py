@@ -35,13 +35,13 @@ class VQStage:
         if run.window % cfg.downsample or run.window < cfg.downsample:
             raise UDEError(f"--window {run.window} must be a positive multiple of {cfg.downsample} frames")
         self.clips = [c for c in ds.split("train") if c.length >= run.window]
+        if not self.clips:
+            raise UDEError(f"no training clip in {ds.root} is as long as the {run.window}-frame window; "
+                           "use a smaller --window")
         self.music = [c for c in self.clips if c.has_audio] if cfg.vq.beat_dims else []
         if cfg.vq.beat_dims and not self.music:
             raise UDEError(f"the config's decoder hears beats (vq.beat_dims) but {ds.root} has no music pair "
                            f"of {run.window} frames to learn them from")
-        if not self.clips:
-            raise UDEError(f"no training clip in {ds.root} is as long as the {run.window}-frame window; "
-                           "use a smaller --window")
         self.val_clips = [c for c in ds.split("val") if c.length >= run.window]
         self.p = stratum_weights(self.clips, run.opts.balance)
         torch.manual_seed(run.opts.seed)
