@@ -51,6 +51,17 @@ def test_measure_on_a_toy_song():
     s = mc.summarise([r, r])
     assert s["samples"] == 2 and s["pace_on_tempo"] == 1.0 and s["bas_over_random"] > 1.5
     assert s["off_tempo"] == []
+    assert r["beat_dip"] < 0.6 < r["beat_dip_random"]  # still on its beats, moving between them
+    assert s["beat_dip"] == pytest.approx(r["beat_dip"])
+
+
+def test_beat_dip_sees_the_beat_apart_from_the_bas():
+    j, beats = _beating(12.0, 0.5)
+    on, rnd = mc.beat_dip(j, FPS, beats)
+    late, _ = mc.beat_dip(j, FPS, beats + 15)  # a quarter of a beat late (60 fps frames)
+    assert on < 0.3 and late > on + 0.3 and rnd > on + 0.3
+    assert mc.beat_dip(mc.resample_joints(j, FPS, 60.0), 60.0, beats)[0] == pytest.approx(on, abs=0.05)
+    assert mc.beat_dip(j, FPS, beats[:1]) == (None, None)
 
 
 def test_on_tempo_is_octave_folded_within_ten_percent():
@@ -150,7 +161,7 @@ def test_table_from_toy_records():
     result["real_pairs"] = {"dance": mc.summarise([rec])}
     text = mc.table(result)
     assert "pace on tempo" in text and "wall time" in text and "a robot dances stiffly" in text
-    assert "pairs dance" in text
+    assert "pairs dance" in text and "beat dip" in text
     result["prompts"] = "unsupported by this model"
     result["targets"] = mc.targets(result)
     assert "unsupported by this model" in mc.table(result)

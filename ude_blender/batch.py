@@ -5,11 +5,12 @@
     python -m ude_blender.batch --job jobs.toml --shard 0/4     # the first of four farm nodes
 
 The generation options are those of `ude generate` (--text/--seconds, --audio/--start/--end,
---job, --seed, --samples, --decoder, --steps, --temperature, --top-k, --top-p, --drafts, --model,
---text-weights); or --motion FILE puts a motion file (.npz, humanoid .bvh) onto the rig
-instead, retargeted the same way (--no-cleanup: its feet as they are). Add-on options:
---rig smpl|FILE.blend[:OBJECT], --out FILE.blend, --export FILE.fbx|.glb|.gltf|.bvh,
---render FILE.mp4 (Workbench: renders without a GPU), --fps, --in-place, --nla, --body.
+--job, --seed, --samples, --decoder, --steps, --temperature, --top-k, --top-p, --drafts,
+--music-drafts, --model, --text-weights); or --motion FILE puts a motion file (.npz,
+humanoid .bvh) onto the rig instead, retargeted the same way (--no-cleanup: its feet as
+they are). Add-on options: --rig smpl|FILE.blend[:OBJECT], --out FILE.blend, --export
+FILE.fbx|.glb|.gltf|.bvh, --render FILE.mp4 (Workbench: renders without a GPU), --fps,
+--in-place, --nla, --body.
 An audio segment also lands in the scene's sequencer as a sound strip playing exactly the
 part used, where it is used, and the frame range covers the motion, so a render carries
 the music in sync.

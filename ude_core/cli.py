@@ -150,6 +150,9 @@ def add_generate_arguments(g) -> None:
     g.add_argument("--drafts", type=int, metavar="N",
                    help="text: draw N drafts per take and keep the one moving most like the training "
                         "clips retrieved for the prompt (default: the model's)")
+    g.add_argument("--music-drafts", type=int, metavar="N",
+                   help="music: draw N drafts per take and keep the one whose motion keeps the beat best "
+                        "(default: the model's)")
     g.add_argument("--no-cleanup", dest="cleanup", action="store_false", default=None,
                    help="keep the decoded motion as it is: no foot locking, leg IK or grounding")
     g.add_argument("--no-beat-sync", dest="beat_sync", action="store_false", default=None,
@@ -173,7 +176,7 @@ def options_from_args(a, base=None):
              "cleanup": getattr(a, "cleanup", None), "audio_hop": getattr(a, "audio_hop", None),
              "beat_sync": getattr(a, "beat_sync", None), "beat_accent": getattr(a, "beat_accent", None),
              "prompt_weight": getattr(a, "prompt_weight", None), "beat_joins": getattr(a, "beat_joins", None),
-             "drafts": getattr(a, "drafts", None)}
+             "drafts": getattr(a, "drafts", None), "music_drafts": getattr(a, "music_drafts", None)}
     return replace(base or Options(), **{k: v for k, v in given.items() if v is not None}).validate()
 
 
@@ -199,7 +202,7 @@ def segments_from_args(a) -> tuple:
 
 
 _SAMPLING_ARGS = ("samples", "decoder", "steps", "temperature", "top_k", "top_p", "cleanup", "audio_hop",
-                  "beat_sync", "beat_accent", "prompt_weight", "beat_joins", "drafts")
+                  "beat_sync", "beat_accent", "prompt_weight", "beat_joins", "drafts", "music_drafts")
 
 
 def _regenerate_job(a):

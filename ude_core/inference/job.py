@@ -110,6 +110,7 @@ class Options:
     prompt_weight: float = 1.0  # a music segment's prompt: 0 ignores it, 1 as trained, more insists
     beat_joins: bool = True  # a text segment next to music ends or starts on a beat of it (inference/chain.py)
     drafts: int | None = None  # text: drafts per take, the one moving most like the retrieved clips kept; None: the model's
+    music_drafts: int | None = None  # music: drafts per take, the one keeping the beat best kept; None: the model's
 
     def validate(self) -> "Options":
         if self.decoder not in ("vq", "dmd"):
@@ -126,8 +127,9 @@ class Options:
             raise UDEError(f"top_k must be 0 (all tokens) or more, got {self.top_k}")
         if self.top_p is not None and not 0 < self.top_p <= 1:
             raise UDEError(f"top_p must be in (0, 1], got {self.top_p}")
-        if self.drafts is not None and not 1 <= self.drafts <= MAX_DRAFTS:
-            raise UDEError(f"drafts must be between 1 and {MAX_DRAFTS}, got {self.drafts}")
+        for name in ("drafts", "music_drafts"):
+            if getattr(self, name) is not None and not 1 <= getattr(self, name) <= MAX_DRAFTS:
+                raise UDEError(f"{name} must be between 1 and {MAX_DRAFTS}, got {getattr(self, name)}")
         if self.audio_hop is not None and not 1 <= self.audio_hop <= 40:
             raise UDEError(f"audio_hop must be between 1 and 40 tokens, got {self.audio_hop}")
         if not (math.isfinite(self.beat_accent) and 0 <= self.beat_accent <= MAX_BEAT_ACCENT):

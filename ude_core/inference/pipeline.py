@@ -199,6 +199,9 @@ class UDEPipeline:
         """Drafts per take: the options', else the model's; one without retrieval (nothing to compare with)."""
         return (self.config.drafts if o.drafts is None else o.drafts) if self.retrieval is not None else 1
 
+    def _music_drafts(self, o: Options) -> int:
+        return self.config.music_drafts if o.music_drafts is None else o.music_drafts
+
     def _text_tokens(self, seg: Segment, n: int, prefix, ctx: _Context, batch: int):
         """n tokens for a text segment, each take the best of the options' drafts (rerank.py)
         where the model retrieves clips."""
@@ -253,6 +256,33 @@ class UDEPipeline:
             done += step
             tail = out[:, -context:]
         return torch.cat(new, dim=1), cond_kw.get("retrieved")
+
+    def _music_tokens(self, seg: Segment, raw: np.ndarray, prefix, ctx: _Context, batch: int):
+        """The tokens of a music segment, each take the best of the options' music drafts:
+        the draft whose motion (VQ-decoded) keeps the music's beat best beyond chance
+        (beats.beat_gain), so that the network's own timing, not the beat sync, puts it there."""
+        import torch
+
+        from ..conditions.audio import music_beats
+        from ..motion.beats import beat_gain
+
+        o = ctx.options
+        drafts = self._music_drafts(o)
+        if drafts <= 1:
+            return self._audio_tokens(seg, raw, prefix, ctx, batch)
+        rows = None if prefix is None else prefix.repeat_interleave(drafts, dim=0)
+        tokens = self._audio_tokens(seg, raw, rows, ctx, batch * drafts)
+        ctx.progress("choosing among drafts", 0.0)
+        heard = None
+        if self.config.vq.beat_dims:
+            heard = torch.from_numpy(self._segment_beats(raw, tokens.shape[1]))[None]
+        with torch.inference_mode():  # the VQ judges, as for text drafts: the DMD would diffuse every draft
+            motions = self._motions(self._decode(tokens, replace(ctx, options=replace(o, decoder="vq")), heard))
+        rng = np.random.default_rng(0)  # the same chance for every draft: the choice is the music's
+        beats = music_beats(raw)
+        gains = [beat_gain(m.joints(), m.fps, beats, rng) for m in motions]
+        gains = np.array([-np.inf if g is None else g for g in gains]).reshape(batch, drafts)
+        return tokens[np.arange(batch) * drafts + gains.argmax(1)]
 
     def _audio_tokens(self, seg: Segment, raw: np.ndarray, prefix, ctx: _Context, batch: int):
         """The authors' sliding window over raw features (N, 438), see the module docstring."""
@@ -406,17 +436,21 @@ class UDEPipeline:
         UTT heard it, so they sit on the token frames), zeros on a text segment."""
         import torch
 
-        from ..conditions.audio import BEAT_COLUMN
-        from ..models.vq import frame_beats
-
         dims, d = self.config.vq.beat_dims, self.config.downsample
         if not dims:
             return None
-        per_frame = self.config.audio_fps / self.config.fps
-        parts = [np.zeros((p.tokens * d, dims), np.float32) if p.raw is None
-                 else frame_beats(np.flatnonzero(p.raw[:, BEAT_COLUMN] > 0.5) / per_frame, p.tokens * d)
+        parts = [np.zeros((p.tokens * d, dims), np.float32) if p.raw is None else self._segment_beats(p.raw, p.tokens)
                  for p in plans]
         return torch.from_numpy(np.concatenate(parts))[None]
+
+    def _segment_beats(self, raw: np.ndarray, tokens: int) -> np.ndarray:
+        """(frames, beat_dims) beat features (vq.frame_beats) of one music segment's
+        `tokens` tokens, from its music features."""
+        from ..conditions.audio import music_beats
+        from ..models.vq import frame_beats
+
+        per_frame = self.config.audio_fps / self.config.fps
+        return frame_beats(music_beats(raw) / per_frame, tokens * self.config.downsample)
 
     # --- the whole job ------------------------------------------------------------------
     def generate(self, segments: Sequence[Segment], options: Options | None = None,
@@ -526,7 +560,7 @@ class UDEPipeline:
             if p.segment.kind == "text":
                 toks = self._text_tokens(p.segment, p.tokens, prefix, own, batch)
             else:
-                toks = self._audio_tokens(p.segment, p.raw, prefix, own, batch)
+                toks = self._music_tokens(p.segment, p.raw, prefix, own, batch)
             pieces.append(toks)
             prefix = toks[:, -PREFIX_TOKENS:]
         return torch.cat(pieces, dim=1)
@@ -570,7 +604,7 @@ class UDEPipeline:
     def _provenance(self, plans, options: Options, take: int, regenerated: int | None = None) -> dict:
         resolved = {"top_k": self.config.top_k if options.top_k is None else options.top_k,
                     "audio_hop": options.audio_hop or self.config.audio_hop,
-                    "drafts": self._drafts(options)}
+                    "drafts": self._drafts(options), "music_drafts": self._music_drafts(options)}
         if options.decoder == "dmd":
             resolved["steps"] = options.steps or self.config.dmd.sample_steps
         return provenance_record(self.model_info, plans, options, take, fps=self.config.fps,

@@ -135,6 +135,9 @@ class UDEConfig:
     # Text segments: drafts drawn per take, the one moving most like the retrieved clips kept
     # (inference/rerank.py); 1 draws one. Needs utt.retrieval.
     drafts: int = 1
+    # Music segments: drafts drawn per take, the one whose motion keeps the music's beat best
+    # beyond chance (motion/beats.py, beat_gain) kept; 1 draws one.
+    music_drafts: int = 1
     audio_dim: int = 438
     audio_fps: int = 60
     vq: VQConfig = field(default_factory=VQConfig)
@@ -197,6 +200,8 @@ class UDEConfig:
         need(1 <= self.audio_hop <= self.window_tokens, "audio_hop must be between 1 and a window of tokens")
         need(20 <= self.beat_sync_bpm <= 300, "beat_sync_bpm must be between 20 and 300")
         need(1 <= self.drafts <= MAX_DRAFTS, f"drafts must be between 1 and {MAX_DRAFTS}, got {self.drafts}")
+        need(1 <= self.music_drafts <= MAX_DRAFTS,
+             f"music_drafts must be between 1 and {MAX_DRAFTS}, got {self.music_drafts}")
         need(0 <= self.top_k <= self.vq.codebook_size,
              f"top_k must be between 0 (off) and the codebook size {self.vq.codebook_size}, got {self.top_k}")
         need(self.dmd.schedule in ("linear", "cosine"), f"unknown diffusion schedule {self.dmd.schedule!r}")

@@ -304,6 +304,16 @@ class UTT(nn.Module):
         h, _ = self._hidden(cond, cond_mask, ids, slots)
         return self.head(h)
 
+    def forward_after(self, caches, cond_mask, tokens, slots=None):
+        """The logits `forward` gives for `tokens`, from the condition's `condition_cache`
+        (with gradients): one condition serves many token sequences, as the beat reward's
+        draws of one window (a condition is ten times longer than its motion)."""
+        self._check_tokens(tokens)
+        ids = torch.cat([self._start(tokens.shape[0], tokens.device), tokens[:, :-1]], dim=1)
+        n = ids.shape[1]
+        h, _ = self._run(self._motion(ids, 0, slots), attention_mask(cond_mask, n)[:, :, -n:], caches)
+        return self.head(h)
+
     def condition_cache(self, glob, seq, seq_mask, z, **cond_kw):
         """(per-block (k, v) of the condition, its mask (B, 1+L)). The condition never
         attends to motion, so this serves whatever tokens follow: the audio window

@@ -7,6 +7,9 @@
 - `music_beat_align_score` does it at the music's 60 fps (the rate of the AIST++ /
   Bailando definition) by interpolating 20 fps joints to 60 fps, so sigma 3 means 50 ms
   as in the papers. `motion_bas` is the same for a Motion against beat times in seconds.
+- `bas_gain`: the score minus the score against as many random beats (the beat reward of
+  training); `beat_dip`: the raw speed on the beats over the speed near them;
+  `beat_gain`: both beyond chance (music drafts).
 
 Beat sync uses these at run time; the evaluation reports the same numbers.
 """
@@ -20,6 +23,8 @@ from .motion import Motion
 BAS_SIGMA = 3.0  # frames, at the rate the score is computed at
 BEAT_SMOOTHING_SIGMA = 5.0  # frames
 BAS_FPS = 60  # the music features' rate; the AIST++/Bailando score is defined at 60 fps
+DIP_FPS = 20  # beat_dip's rate: the motion's own
+DIP_NEAR = 3  # frames either side of a beat (0.15 s) that beat_dip compares the beat with
 
 
 def check_joints(joints) -> np.ndarray:
@@ -82,6 +87,67 @@ def music_beat_align_score(joints, fps: float, music_beat_frames, music_fps: flo
     music = np.asarray(music_beat_frames, dtype=np.float64).reshape(-1) * (rate / music_fps)
     music = music[(music >= 0) & (music <= len(j) - 1)]
     return beat_align_score(music, motion_beats(j))
+
+
+def _music_frames(music_beat_frames, music_fps: float, rate: float, frames: int) -> np.ndarray:
+    music = np.asarray(music_beat_frames, dtype=np.float64).reshape(-1) * (rate / music_fps)
+    return music[(music >= 0) & (music <= frames - 1)]
+
+
+def bas_gain(joints, fps: float, music_beat_frames, rng, draws: int = 8, music_fps: float = BAS_FPS,
+             min_beats: int = 2) -> float | None:
+    """How far a motion keeps the music's beat beyond chance: its Beat Align Score against
+    the music beats (music frames, 60 fps) minus the mean against as many beats at uniformly
+    random times (`draws` sets from `rng`), so that a motion with a kinematic beat
+    everywhere gains nothing. None with fewer than `min_beats` beats within the motion."""
+    j = resample_joints(joints, fps, BAS_FPS)
+    music = _music_frames(music_beat_frames, music_fps, BAS_FPS, len(j))
+    if len(music) < min_beats:
+        return None
+    motion = motion_beats(j)
+    chance = np.mean([beat_align_score(np.sort(rng.uniform(0, len(j) - 1, len(music))), motion)
+                      for _ in range(draws)])
+    return beat_align_score(music, motion) - float(chance)
+
+
+def beat_dip(joints, fps: float, music_beat_frames, music_fps: float = BAS_FPS) -> float | None:
+    """The body's slowing on the beats, apart from the BAS's smoothed minima: the raw mean
+    joint speed on the frames (at DIP_FPS) nearest the music beats over that on the frames
+    within DIP_NEAR of them; under 1 when the body slows on the beats (real dance pairs
+    about 0.95). None with fewer than two beats within the motion."""
+    j = resample_joints(joints, fps, DIP_FPS)
+    if len(j) < 2:
+        return None
+    at = np.unique(np.rint(_music_frames(music_beat_frames, music_fps, DIP_FPS, len(j))).astype(np.int64))
+    if len(at) < 2:
+        return None
+    speed = np.linalg.norm(np.gradient(j, axis=0), axis=-1).mean(axis=1)
+    near = np.zeros(len(j), bool)
+    for k in range(-DIP_NEAR, DIP_NEAR + 1):
+        near[np.clip(at + k, 0, len(j) - 1)] = True
+    around = speed[near].mean()
+    return float(speed[at].mean() / around) if around > 1e-9 else None
+
+
+def beat_gain(joints, fps: float, music_beat_frames, rng, draws: int = 8, music_fps: float = BAS_FPS) -> float | None:
+    """Both measures of keeping the beat beyond chance, summed: `bas_gain` (kinematic beats
+    near the music's) and how much deeper the body slows on the music's beats than on as
+    many random ones (`beat_dip`). Picking by one alone moves mostly that one."""
+    gain = bas_gain(joints, fps, music_beat_frames, rng, draws, music_fps)
+    dip = beat_dip(joints, fps, music_beat_frames, music_fps)
+    if gain is None or dip is None:
+        return None
+    return gain + random_beat_dip(joints, fps, music_beat_frames, rng, draws, music_fps) - dip
+
+
+def random_beat_dip(joints, fps: float, music_beat_frames, rng, draws: int = 8, music_fps: float = BAS_FPS) -> float:
+    """`beat_dip` against as many beats at uniformly random times, mean of `draws` sets."""
+    frames = (len(check_joints(joints)) - 1) * music_fps / fps
+    beats = np.asarray(music_beat_frames, dtype=np.float64).reshape(-1)
+    n = max(int(((beats >= 0) & (beats <= frames)).sum()), 2)
+    chance = [beat_dip(joints, fps, rng.uniform(0, frames, n), music_fps) for _ in range(draws)]
+    chance = [c for c in chance if c is not None]
+    return float(np.mean(chance)) if chance else 1.0
 
 
 def motion_beat_times(motion: Motion) -> np.ndarray:

@@ -1,7 +1,7 @@
 """Does music make dance, on the beat, on songs the model never heard?
 
     python -m ude_research.eval.music_check [--model DIR] [--songs 12] [--seconds 12] [--samples 2]
-        [--evaluator assets/evaluator] [--data DATASET] [--prompts] [--json OUT]
+        [--evaluator assets/evaluator] [--data DATASET] [--prompts] [--music-drafts N] [--json OUT]
 
 Songs. `song_plan` spreads `--songs` songs evenly over 70-170 BPM and deals the
 synthesizer's genres (`music_synth.GENRES`, sorted) round robin; each is rendered with a
@@ -25,6 +25,10 @@ modes, `beat_sync` (the pipeline as shipped) and `model_alone` (`beat_sync=False
   controls: the same motion against as many beats at uniformly random times
   (`random_beat_bas`: mean over CONTROL_DRAWS draws, seeded by CONTROL_SEED and the song),
   and against the beats of a different song (the next one in the plan: another tempo).
+- beat dip (`beats.beat_dip`), a measure apart from the BAS's smoothed speed minima: the
+  raw mean joint speed on the motion frames nearest the music beats over that on the
+  frames within 0.15 s of them, under 1 when the body slows on the beats; and the same
+  motion against as many random beats.
 - travel (`travel`): the pelvis's horizontal distance start -> end and its horizontal
   path length, both per 12 s (TRAVEL_SECONDS); with --data set against the real dance
   clips of the test and val splits (Bandai content "dance-*" or stratum "cmu:dance",
@@ -237,6 +241,19 @@ def random_beat_bas(joints, fps: float, n_beats: int, draws: int = CONTROL_DRAWS
     return float(np.mean(scores))
 
 
+def beat_dip(joints, fps: float, music_beat_frames, seed=CONTROL_SEED) -> tuple[float | None, float | None]:
+    """(beats.beat_dip against the music beats (60 fps frames), the same against as many
+    random beats, mean of CONTROL_DRAWS sets seeded by `seed`), None where fewer than two
+    beats fall within the motion."""
+    from ude_core.motion.beats import beat_dip as dip, random_beat_dip
+
+    on = dip(joints, fps, music_beat_frames)
+    if on is None:
+        return None, None
+    chance = random_beat_dip(joints, fps, music_beat_frames, np.random.default_rng(seed), CONTROL_DRAWS)
+    return round(on, 4), round(chance, 4)
+
+
 def travel(path, fps: float, per_seconds: float = TRAVEL_SECONDS) -> dict:
     """Horizontal travel of a root path, (T, 3) world positions with Y up or (T, 2) floor
     positions (x, z): distance start -> end and path length in metres, and both scaled to
@@ -283,6 +300,7 @@ def measure(joints, fps: float, song: dict, other: dict | None = None) -> dict:
            "root_speed": round(root_speed(j, fps), 4),
            "ankle_path_per_12s": [travel(j[:, a], fps)["path_per_12s"] for a in (L_ANKLE, R_ANKLE)],
            "body_speed": body_speed(j, fps)}
+    rec["beat_dip"], rec["beat_dip_random"] = beat_dip(j, fps, beats, seed=[CONTROL_SEED, song["index"]])
     if rec["bas_random"] is not None:
         rec["bas_random"] = round(rec["bas_random"], 4)
     if other is not None:
@@ -405,15 +423,17 @@ def real_pairs(ds, seconds: float) -> dict[str, list[dict]]:
 
 # --- generation ----------------------------------------------------------------------------
 
-def generate(pipe, songs: list[dict], samples: int, mode: str, prompt: str = "") -> list[dict]:
-    """One record per sample of each song in `mode` (with `prompt` on the music segment)."""
+def generate(pipe, songs: list[dict], samples: int, mode: str, prompt: str = "", drafts: int | None = None
+             ) -> list[dict]:
+    """One record per sample of each song in `mode` (with `prompt` on the music segment,
+    `drafts` music drafts: None, the model's)."""
     from ude_core.inference.job import Options, Segment
 
     rows = []
     for i, song in enumerate(songs):
         other = songs[(i + 1) % len(songs)] if len(songs) > 1 else None
         motions = pipe.generate([Segment("audio", path=song["path"], prompt=prompt)],
-                                Options(seed=SAMPLE_SEED, samples=samples, **MODES[mode]))
+                                Options(seed=SAMPLE_SEED, samples=samples, music_drafts=drafts, **MODES[mode]))
         for s, m in enumerate(motions):
             j = m.joints().astype(np.float64)
             rec = {"song": song["index"], "genre": song["genre"], "bpm": song["bpm"],
@@ -459,6 +479,7 @@ def summarise(rows: list[dict], real: dict | None = None) -> dict:
            "share_bas_over_1.5x_random": _share(
                None if r["bas"] is None or r["bas_random"] is None else r["bas"] >= 1.5 * r["bas_random"]
                for r in rows),
+           "beat_dip": _mean(r["beat_dip"] for r in rows), "beat_dip_random": _mean(r["beat_dip_random"] for r in rows),
            "bas_list": [r["bas"] for r in rows], "bas_random_list": [r["bas_random"] for r in rows],
            "displacement_per_12s": [r["travel"]["displacement_per_12s"] for r in rows],
            "path_per_12s": [r["travel"]["path_per_12s"] for r in rows],
@@ -558,6 +579,8 @@ def table(result: dict) -> str:
     lines.append("(disp/path: medians in m per 12 s; onTempo vs the rendered tempo, trackd vs the tracked one; "
                  "BAS vs tracked beats; random: same motion vs as many random beats; other: vs another song's beats;"
                  " pairs: the data's own music pairs, each against its own music)")
+    lines.append("beat dip (speed on the beats / near them; random beats): " + ", ".join(
+        f"{name} {_f(s['beat_dip'], 0)} ({_f(s['beat_dip_random'], 0)})" for name, s in rows))
     for mode, s in result["modes"].items():
         lines.append(f"{mode}: paces {s['pace_bpm']}")
         lines.append(f"{mode}: off tempo " + (", ".join(f"song {o['song']} ({o['bpm']:g} BPM) sample {o['sample']}: "
@@ -588,7 +611,7 @@ def _strip(rows):
 
 
 def run(model=None, songs: int = 12, seconds: float = TRAVEL_SECONDS, samples: int = 2, evaluator=None,
-        data=None, prompts: bool = False) -> dict:
+        data=None, prompts: bool = False, drafts: int | None = None) -> dict:
     from ude_core.errors import UDEError
     from ude_core.inference.pipeline import UDEPipeline
 
@@ -601,6 +624,8 @@ def run(model=None, songs: int = 12, seconds: float = TRAVEL_SECONDS, samples: i
         from ude_research.data.dataset import MotionDataset
 
         ds = MotionDataset.load(data)
+    if drafts is not None:
+        notes.append(f"{drafts} music drafts per take (Options.music_drafts)")
     result = {"model": str(model or "built-in"), "seconds": seconds, "samples_per_song": samples,
               "seed_space": {"base": SEED_BASE, "build_bound": BUILD_SEED_BOUND}}
     if ds is not None:
@@ -624,7 +649,7 @@ def run(model=None, songs: int = 12, seconds: float = TRAVEL_SECONDS, samples: i
         rows = {}
         for mode in MODES:
             t = time.monotonic()
-            rows[mode] = generate(pipe, song_rows, samples, mode)
+            rows[mode] = generate(pipe, song_rows, samples, mode, drafts=drafts)
             gen_s += time.monotonic() - t
             _say(f"{mode}: {len(rows[mode])} samples")
         prompt_rows = {}
@@ -632,7 +657,7 @@ def run(model=None, songs: int = 12, seconds: float = TRAVEL_SECONDS, samples: i
             try:
                 for prompt in PROMPTS:
                     t = time.monotonic()
-                    prompt_rows[prompt] = generate(pipe, song_rows, samples, "beat_sync", prompt)
+                    prompt_rows[prompt] = generate(pipe, song_rows, samples, "beat_sync", prompt, drafts)
                     gen_s += time.monotonic() - t
                     _say(f"prompt {prompt!r}: {len(prompt_rows[prompt])} samples")
             except UDEError as e:
@@ -686,6 +711,7 @@ def main(argv=None) -> int:
     p.add_argument("--no-read", action="store_true", help="skip the evaluator's read-back")
     p.add_argument("--data", help="dataset folder: real dance to compare with, and the read-back's prototypes")
     p.add_argument("--prompts", action="store_true", help="also the songs with prompts (PROMPTS)")
+    p.add_argument("--music-drafts", type=int, metavar="N", help="music drafts per take (default: the model's)")
     p.add_argument("--json", help="write the result (with every sample's record) here")
     a = p.parse_args(argv)
     if not 1 <= a.samples <= 64:
@@ -694,7 +720,8 @@ def main(argv=None) -> int:
         raise SystemExit("music_check: --songs must be at least 1")
     if not 2.0 <= a.seconds <= 600:
         raise SystemExit("music_check: --seconds must be between 2 and 600")
-    result = run(a.model, a.songs, a.seconds, a.samples, False if a.no_read else a.evaluator, a.data, a.prompts)
+    result = run(a.model, a.songs, a.seconds, a.samples, False if a.no_read else a.evaluator, a.data, a.prompts,
+                 a.music_drafts)
     from ude_research.eval.evaluate import report
 
     return report(result, table(result), a.json)

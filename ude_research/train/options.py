@@ -13,7 +13,7 @@ COLUMNS = {
     "vq": ["loss", "rec", "vel", "codebook", "commit", "foot_contact", "foot_vel", "speed", "usage", "perplexity",
            "restarted", "val_loss", "val_rec", "val_usage", "val_foot_contact"],
     "utt": ["loss", "ce_text", "acc_text", "ce_audio", "acc_audio", "adv_g", "adv_d", "beat", "beat_ratio",
-            "beat_ratio_real", "hold", "val_ce_text", "val_acc_text", "val_ce_audio", "val_acc_audio"],
+            "beat_ratio_real", "hold", "reward", "reward_pg", "reward_kl", "val_ce_text", "val_acc_text", "val_ce_audio", "val_acc_audio"],
     "dmd": ["loss", "foot_contact", "foot_vel", "val_loss"],
 }
 
@@ -63,6 +63,8 @@ class TrainOptions:
     music_token_noise: float | None = None  # utt: that rate on music windows (None: token_noise)
     dance_prompt: float = 0.5        # utt: share of dance music windows prompted with their text (the rest: music alone)
     hold_music: float = 0.0          # utt: weight of the KL to the --init bundle's output on music alone (hold.py)
+    beat_reward: float = 0.0         # utt: weight of the beat reward on the UTT's own draws (beat_reward.py)
+    beat_draws: bool = False         # utt: the beat loss on the UTT's own draws instead of teacher-forced windows
 
 
 # The options that shape what a run learns; state.json keeps them so that a bundle can say how
@@ -70,7 +72,8 @@ class TrainOptions:
 RECIPE = ("steps", "batch", "lr", "warmup", "schedule", "window", "seed", "adv", "adv_start",
           "audio_ratio", "audio_batch", "token_stride", "restart_every", "grad_clip",
           "weight_decay", "init", "balance", "decoder_only", "foot_weight", "speed_weight", "beat_weight", "self_retrieval",
-          "token_noise", "music_token_noise", "dance_prompt", "hold_music")
+          "token_noise", "music_token_noise", "dance_prompt", "hold_music",
+          "beat_reward", "beat_draws")
 
 
 def recipe(opts: TrainOptions) -> dict:

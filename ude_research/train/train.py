@@ -79,8 +79,9 @@ def train(opts: TrainOptions) -> dict:
     for name in ("audio_ratio", "self_retrieval", "token_noise", "music_token_noise", "dance_prompt"):
         if getattr(opts, name) is not None and not 0 <= getattr(opts, name) <= 1:
             raise UDEError(f"--{name.replace('_', '-')} is a share from 0 to 1, got {getattr(opts, name)}")
-    if opts.hold_music < 0:
-        raise UDEError(f"--hold-music is a weight of at least 0, got {opts.hold_music}")
+    for name in ("hold_music", "beat_reward"):
+        if not getattr(opts, name) >= 0:
+            raise UDEError(f"--{name.replace('_', '-')} is a weight of at least 0, got {getattr(opts, name)}")
     if opts.schedule not in ("cosine", "step", "constant"):
         raise UDEError(f"--schedule must be cosine, step or constant, got {opts.schedule!r}")
     if opts.threads:
@@ -249,6 +250,13 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
                    help="utt, with --init: music windows without a prompt also learn the --init bundle's "
                         "own next-token distribution (KL at this weight), so a fine-tune keeps what music "
                         "alone made (default 0: off)")
+    p.add_argument("--beat-reward", type=float, default=0.0, metavar="WEIGHT",
+                   help="utt: music windows are also drawn by the UTT itself and rewarded for beat alignment "
+                        "(REINFORCE; with --hold-music those draws are also held near the --init bundle; "
+                        "default 0: off)")
+    p.add_argument("--beat-draws", action="store_true",
+                   help="utt, with --beat-weight: the beat loss is taken on music windows the UTT draws itself, "
+                        "as at generation, instead of on teacher-forced ones")
     p.add_argument("--grad-clip", type=float, default=1.0)
     p.add_argument("--weight-decay", type=float, default=0.01)
     p.add_argument("--text-weights", help="CLIP ViT-B/32 weights, for a config with the CLIP text encoder")

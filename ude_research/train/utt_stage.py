@@ -25,7 +25,9 @@ decoder that hears the beats (vq.py) is given them there, as at generation. With
 `--token-noise`, the history the UTT is fed is partly random codes (tokens.corrupt_tokens);
 `--music-token-noise` sets that rate for the music windows on their own. With
 `--hold-music`, music windows without a prompt also learn the --init bundle's own output
-(hold.py).
+(hold.py). With `--beat-reward`, music steps also draw each window themselves and reward
+the draws that keep the beat (beat_reward.py); --hold-music then also holds those draws
+near the --init bundle.
 """
 
 from __future__ import annotations
@@ -185,6 +187,14 @@ class UTTStage:
         self.norm = motion_norm(run)
         self.hold = run.opts.hold_music if self.pools["train", "audio"] else 0.0
         self.teacher = load_teacher(run, generator_module) if self.hold > 0 else None
+        self.reward = run.opts.beat_reward if self.pools["train", "audio"] else 0.0
+        if self.reward > 0 and cfg.frame_dim != 147:
+            raise UDEError(f"--beat-reward needs the rot6d layout (147 channels), the config has {cfg.frame_dim}")
+        self.beat_draws = run.opts.beat_draws and self.beat_weight > 0
+        if run.opts.beat_draws and run.opts.beat_weight <= 0:
+            raise UDEError("--beat-draws takes the beat loss on the UTT's own draws: give --beat-weight too")
+        if (self.reward > 0 or self.beat_draws) and run.dist.world > 1:
+            raise UDEError("--beat-reward and --beat-draws train in one process only (no torchrun)")
         self.adv = run.opts.adv and cfg.utt.adv_weight > 0
         self.adv_start = run.opts.adv_start if run.opts.adv_start is not None else run.opts.steps // 5
         self.used_adv = False
@@ -374,8 +384,13 @@ class UTTStage:
             if hold is not None:
                 loss = loss + self.hold * hold
                 out["hold"] = hold
+        if modality == "audio" and (self.reward > 0 or self.beat_draws):
+            terms = self._on_draws(feats, fmask, extra, spans, tokens, tmask)
+            loss = loss + self.reward * terms.get("reward_pg", 0.0) + self.hold * terms.get("reward_kl", 0.0) \
+                + self.beat_weight * terms.get("beat", 0.0)
+            out.update(terms)
         adv = self.adv and step >= self.adv_start
-        beat = modality == "audio" and self.beat_weight > 0
+        beat = modality == "audio" and self.beat_weight > 0 and not self.beat_draws
         if adv or beat:
             # straight-through Gumbel-softmax: the decoder sees real codes, gradients the soft mix;
             # padding gets the real tokens on both sides so it tells the discriminator nothing
@@ -410,6 +425,70 @@ class UTTStage:
             optimizer_step(d_loss, self.disc, self.optimizers["disc"], run.opts.grad_clip)
             out["adv_d"] = d_loss
         out["loss"] = loss
+        return out
+
+    def _on_draws(self, feats, fmask, extra, spans, tokens, tmask) -> dict:
+        """Terms on the UTT's own draws: each music window drawn REWARD_SAMPLES times as
+        generation draws it; with --beat-reward the draws are scored and their
+        log-likelihood weighted by their advantage (beat_reward.py); with --beat-draws the
+        beat loss is taken on them (a straight-through resample of each token given the
+        draw's own past); with a teacher (--hold-music) also their KL to it."""
+        import torch
+        import torch.nn.functional as F
+
+        from ude_core.models.utt import audio_slots
+        from ude_research.train.beat_reward import REWARD_SAMPLES, advantages, policy_loss, sample_reward
+        from ude_research.train.foot_loss import joints_from_features
+
+        run, cfg = self.run, self.run.cfg
+        rep = torch.arange(len(spans), device=feats.device).repeat_interleave(REWARD_SAMPLES)
+        z = self.utt.draw_noise(len(spans), device=feats.device)  # a window's draws share its noise
+
+        def condition(mate, utt):
+            glob, seq, seq_mask = mate(feats, fmask, "audio")
+            kw = {"retrieved": extra.get("retrieved")}
+            if "prompt" in extra:
+                p = extra["prompt"]
+                kw.update(prompt=mate(p[0], p[1], "text")[0], prompt_weight=p[2])
+            caches, cond_mask = utt.condition_cache(glob, seq, seq_mask, z, **kw)
+            slots = audio_slots(seq, cfg.audio_per_token, extra.get("beats"))
+            return [take_rows(c, rep) for c in caches], cond_mask[rep], slots[rep]
+
+        with torch.no_grad():
+            self.gen_core.eval()  # drawn as generation draws: no dropout
+            caches, cond_mask, slots = condition(self.mate, self.utt)
+            drawn = self.utt.sample_after(caches, cond_mask, tmask.shape[1], top_k=cfg.top_k or None, slots=slots)
+            self.gen_core.train()
+            frames = drawn.shape[1] * cfg.downsample
+            heard = self._decoder_beats(spans, frames)  # per window
+        caches, cond_mask, slots = condition(self.mate, self.utt)
+        logits = self.utt.forward_after(caches, cond_mask, drawn, slots)
+        out = {}
+        if self.reward > 0:
+            with torch.no_grad():
+                joints = joints_from_features(self.vq.decode(drawn, take_rows(heard, rep)) * self.norm[1] + self.norm[0])
+            rewards = []
+            for i, (ci, start, k) in enumerate(spans[int(r)] for r in rep):
+                beats = run.ds.window_beats(run.ds.clips[ci], start, k * cfg.downsample)
+                rewards.append(sample_reward(joints[i, :k * cfg.downsample].cpu().numpy(), cfg.fps, beats, run.rng))
+            adv = torch.from_numpy(advantages(rewards, REWARD_SAMPLES)).to(feats.device)
+            scored = [r for r in rewards if r is not None]
+            out.update(reward_pg=policy_loss(logits, drawn, tmask[rep], adv),
+                       reward=torch.tensor(float(np.mean(scored)) if scored else 0.0))
+        if self.beat_draws:
+            from ude_research.train.beat_loss import beat_loss
+
+            probs = F.gumbel_softmax(logits, tau=1.0, hard=True)
+            fake = self.vq.decode_soft(probs, take_rows(heard, rep))
+            with torch.no_grad():
+                real = self.vq.decode(tokens, heard)[rep]
+            valid = tmask[rep].repeat_interleave(cfg.downsample, dim=1)
+            out.update(beat_loss(fake, real, self._beat_frames(spans, frames)[rep], valid, *self.norm))
+        if self.teacher is not None:
+            with torch.no_grad():
+                caches, cond_mask, slots = condition(self.teacher.mate, self.teacher.utt)
+                taught = self.teacher.utt.forward_after(caches, cond_mask, drawn, slots)
+            out["reward_kl"] = kl_to_teacher(logits, taught, tmask[rep])
         return out
 
     def _hold(self, feats, fmask, tokens, tmask, extra, logits):

@@ -1,0 +1,75 @@
+"""Music drafts: the two measures of keeping the beat beyond chance (BAS gain, beat dip) and
+the pipeline keeping, of each take's drafts, the one that keeps the beat best."""
+
+import numpy as np
+import pytest
+
+from test_beat_reward import pulsing
+from ude_core.errors import UDEError
+from ude_core.motion import beats as B
+
+FPS = 20
+BEATS = np.arange(5, 160, 10.0) * 3  # 120 BPM, as 60 fps music frames
+
+
+def test_both_measures_tell_the_beat_from_half_a_beat_late():
+    on, late = pulsing(160, BEATS / 3), pulsing(160, BEATS / 3 + 5)
+    rng = np.random.default_rng(0)
+    assert B.bas_gain(on, FPS, BEATS, rng) > 0.4 > 0.05 > B.bas_gain(late, FPS, BEATS, rng)
+    assert B.beat_dip(on, FPS, BEATS) < 0.5 < 0.9 < B.beat_dip(late, FPS, BEATS)  # late: fast on the beat
+    assert 0.8 < B.random_beat_dip(on, FPS, BEATS, rng) < 1.1
+    assert B.beat_gain(on, FPS, BEATS, rng) > B.beat_gain(late, FPS, BEATS, rng) + 0.8
+    assert B.bas_gain(on, FPS, BEATS[:1], rng) is None and B.beat_dip(on, FPS, BEATS[:1]) is None
+    assert B.beat_gain(on, FPS, BEATS + 10_000, rng) is None  # every beat after the motion
+
+
+def test_the_pipeline_keeps_the_draft_that_keeps_the_beat(tmp_path, pulse_song, monkeypatch):
+    """Each take is one of its own drafts, the one beat_gain scores highest against the
+    segment's own beats; one draft is the plain draw, and the option is checked."""
+    from ude_core.conditions.audio import features_from_file, music_beats
+    from ude_core.inference.job import Options, Segment
+    from ude_core.inference.pipeline import UDEPipeline
+    from ude_core.models.bundle import init_bundle
+    from ude_core.models.config import default_config
+
+    pipe = UDEPipeline.load(init_bundle(tmp_path / "m", default_config()))
+    song = pulse_song(4.0)
+    seg = [Segment("audio", path=str(song))]
+    kw = dict(cleanup=False, beat_sync=False)
+    plain = pipe.generate(seg, Options(samples=2, **kw))
+    one = pipe.generate(seg, Options(samples=2, music_drafts=1, **kw))
+    assert all(np.array_equal(a.tokens, b.tokens) for a, b in zip(plain, one))
+    drawn = pipe.generate(seg, Options(samples=6, **kw))  # the same draws, unpicked
+    seen, real = [], B.beat_gain
+
+    def second(joints, fps, beats, rng, **k):  # the second draft of each take scores highest
+        seen.append(np.asarray(beats))
+        real(joints, fps, beats, rng, **k)
+        return 1.0 if len(seen) % 3 == 2 else 0.0
+
+    monkeypatch.setattr(B, "beat_gain", second)
+    picked = pipe.generate(seg, Options(samples=2, music_drafts=3, **kw))
+    assert len(seen) == 6
+    assert all(np.array_equal(m.tokens, drawn[3 * take + 1].tokens) for take, m in enumerate(picked))
+    want = music_beats(features_from_file(str(song)))
+    assert len(want) >= 4 and all(np.array_equal(b, want[:len(b)]) for b in seen)
+    assert picked[0].provenance["resolved"]["music_drafts"] == 3 and plain[0].provenance["resolved"]["music_drafts"] == 1
+    with pytest.raises(UDEError, match="music_drafts must be between 1 and 16"):
+        pipe.generate(seg, Options(music_drafts=0))
+
+
+def test_music_drafts_from_the_command_line_and_the_config():
+    import argparse
+    import dataclasses
+
+    from ude_core import cli
+    from ude_core.models.config import default_config
+
+    p = argparse.ArgumentParser()
+    cli.add_generate_arguments(p)
+    assert cli.options_from_args(p.parse_args(["--music-drafts", "4"])).music_drafts == 4
+    assert cli.options_from_args(p.parse_args([])).music_drafts is None  # the model's
+    cfg = default_config()
+    assert cfg.music_drafts == 1
+    with pytest.raises(UDEError, match="music_drafts must be between 1 and 16"):
+        dataclasses.replace(cfg, music_drafts=17).validate()
