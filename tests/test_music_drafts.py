@@ -4,6 +4,8 @@ the pipeline keeping, of each take's drafts, the one that keeps the beat best.""
 import numpy as np
 import pytest
 
+torch = pytest.importorskip("torch")
+
 from test_beat_reward import pulsing
 from ude_core.errors import UDEError
 from ude_core.motion import beats as B
@@ -30,16 +32,23 @@ def test_the_pipeline_keeps_the_draft_that_keeps_the_beat(tmp_path, pulse_song, 
     from ude_core.inference.job import Options, Segment
     from ude_core.inference.pipeline import UDEPipeline
     from ude_core.models.bundle import init_bundle
-    from ude_core.models.config import default_config
 
-    pipe = UDEPipeline.load(init_bundle(tmp_path / "m", default_config()))
-    song = pulse_song(4.0)
+    from test_train import tiny_config
+
+    pipe = UDEPipeline.load(init_bundle(tmp_path / "m", tiny_config()))
+    song = pulse_song(10.0)  # longer than a window: the sliding steps share keys too
     seg = [Segment("audio", path=str(song))]
-    kw = dict(cleanup=False, beat_sync=False)
+    kw = dict(cleanup=False, beat_sync=False, audio_hop=4)
     plain = pipe.generate(seg, Options(samples=2, **kw))
     one = pipe.generate(seg, Options(samples=2, music_drafts=1, **kw))
     assert all(np.array_equal(a.tokens, b.tokens) for a, b in zip(plain, one))
-    drawn = pipe.generate(seg, Options(samples=6, **kw))  # the same draws, unpicked
+    drafts, draw = [], UDEPipeline._audio_tokens
+
+    def drawn(self, *a, **k):
+        drafts.append(draw(self, *a, **k))
+        return drafts[-1]
+
+    monkeypatch.setattr(UDEPipeline, "_audio_tokens", drawn)
     seen, real = [], B.beat_gain
 
     def second(joints, fps, beats, rng, **k):  # the second draft of each take scores highest
@@ -49,13 +58,35 @@ def test_the_pipeline_keeps_the_draft_that_keeps_the_beat(tmp_path, pulse_song, 
 
     monkeypatch.setattr(B, "beat_gain", second)
     picked = pipe.generate(seg, Options(samples=2, music_drafts=3, **kw))
-    assert len(seen) == 6
-    assert all(np.array_equal(m.tokens, drawn[3 * take + 1].tokens) for take, m in enumerate(picked))
+    (rows,) = drafts
+    assert len(seen) == 6 and rows.shape[0] == 6 and len({tuple(r) for r in rows.tolist()}) > 1
+    assert all(np.array_equal(m.tokens, rows[3 * take + 1].numpy()) for take, m in enumerate(picked))
+    # a take's drafts share its noise and condition keys: the reference path, which
+    # recomputes every row's condition, draws the same
+    pipe.recompute = True
+    again = pipe.generate(seg, Options(samples=2, music_drafts=3, **kw))
+    pipe.recompute = False
+    assert torch.equal(drafts[1], rows) and all(np.array_equal(a.tokens, b.tokens) for a, b in zip(again, picked))
     want = music_beats(features_from_file(str(song)))
     assert len(want) >= 4 and all(np.array_equal(b, want[:len(b)]) for b in seen)
     assert picked[0].provenance["resolved"]["music_drafts"] == 3 and plain[0].provenance["resolved"]["music_drafts"] == 1
     with pytest.raises(UDEError, match="music_drafts must be between 1 and 16"):
         pipe.generate(seg, Options(music_drafts=0))
+
+
+def test_the_models_music_drafts_serve_only_without_beat_sync(tmp_path, pulse_song):
+    import dataclasses
+
+    from test_train import tiny_config
+    from ude_core.inference.job import Options, Segment
+    from ude_core.inference.pipeline import UDEPipeline
+    from ude_core.models.bundle import init_bundle
+
+    pipe = UDEPipeline.load(init_bundle(tmp_path / "m", dataclasses.replace(tiny_config(), music_drafts=3)))
+    seg = [Segment("audio", path=str(pulse_song(4.0)))]
+    drafts = lambda **kw: pipe.generate(seg, Options(cleanup=False, **kw))[0].provenance["resolved"]["music_drafts"]  # noqa: E731
+    assert drafts() == 1 and drafts(beat_sync=False) == 3  # the sync would put any draft on the beats
+    assert drafts(music_drafts=2) == 2 and drafts(beat_sync=False, music_drafts=1) == 1
 
 
 def test_music_drafts_from_the_command_line_and_the_config():

@@ -265,8 +265,9 @@ def bench_model(pipe, opts: BenchOptions, song30: Path, say) -> dict:
 
     for name, segs, options in (("text_8s_vq", text, Options(seed=0)),
                                 ("text_8s_dmd_ddim20", text, Options(seed=0, decoder="dmd", steps=20)),
-                                # the authors' work, token for token: their window, no beat sync
-                                ("audio_30s_vq", audio, Options(seed=0, audio_hop=1, beat_sync=False))):
+                                # the authors' work, token for token: their window, no beat sync, one draw
+                                ("audio_30s_vq", audio, Options(seed=0, audio_hop=1, beat_sync=False,
+                                                                music_drafts=1))):
         pipe.recompute = False
         fast = timed(name, lambda: generate(segs, options))
         if name == "text_8s_dmd_ddim20":  # the decoder has no cache: the reference would only repeat
@@ -286,6 +287,10 @@ def bench_model(pipe, opts: BenchOptions, song30: Path, say) -> dict:
         timed("audio_30s_vq_model_hop", lambda: generate(audio, Options(seed=0)))
         say(f"  30 s audio->motion, the model's defaults (window hop of {cfg.audio_hop} tokens, beat sync): "
             f"{r['audio_30s_vq_model_hop']:.3f} s")
+    if cfg.music_drafts > 1:  # what --no-beat-sync costs with the model's music drafts
+        timed("audio_30s_vq_no_beat_sync", lambda: generate(audio, Options(seed=0, beat_sync=False)))
+        say(f"  30 s audio->motion without beat sync, {cfg.music_drafts} music drafts: "
+            f"{r['audio_30s_vq_no_beat_sync']:.3f} s")
     if opts.full or opts.quick or cfg.name.startswith("default"):
         # generating again from the same song (another seed, say) reuses its features
         timed("audio_30s_vq_same_song_again", lambda: pipe.generate(audio, Options(seed=1)))
@@ -483,6 +488,7 @@ def table(res: dict) -> str:
             ("8 s text->motion, DMD 20 DDIM", "text_8s_dmd_ddim20", None),
             ("30 s audio->motion, VQ (window hop 1, the authors')", "audio_30s_vq", None),
             ("30 s audio->motion, VQ, the model's defaults (its window hop, beat sync)", "audio_30s_vq_model_hop", None),
+            ("30 s audio->motion, VQ, no beat sync (the model's music drafts)", "audio_30s_vq_no_beat_sync", None),
             ("30 s audio->motion, VQ, reference", "audio_30s_vq_reference", "audio_30s_vq"),
             ("30 s audio->motion again, same song", "audio_30s_vq_same_song_again", None),
             ("bench process peak memory so far (MB, both models loaded)", "peak_memory_mb_so_far", None)]

@@ -110,7 +110,7 @@ class Options:
     prompt_weight: float = 1.0  # a music segment's prompt: 0 ignores it, 1 as trained, more insists
     beat_joins: bool = True  # a text segment next to music ends or starts on a beat of it (inference/chain.py)
     drafts: int | None = None  # text: drafts per take, the one moving most like the retrieved clips kept; None: the model's
-    music_drafts: int | None = None  # music: drafts per take, the one keeping the beat best kept; None: the model's
+    music_drafts: int | None = None  # music: drafts per take, the one keeping the beat best kept; None: the model's without beat sync, 1 with
 
     def validate(self) -> "Options":
         if self.decoder not in ("vq", "dmd"):

@@ -200,7 +200,11 @@ class UDEPipeline:
         return (self.config.drafts if o.drafts is None else o.drafts) if self.retrieval is not None else 1
 
     def _music_drafts(self, o: Options) -> int:
-        return self.config.music_drafts if o.music_drafts is None else o.music_drafts
+        """Music drafts per take: the options', else the model's without beat sync and one
+        with it (the sync puts any draft on the beats: more would add only time)."""
+        if o.music_drafts is not None:
+            return o.music_drafts
+        return 1 if o.beat_sync else self.config.music_drafts
 
     def _text_tokens(self, seg: Segment, n: int, prefix, ctx: _Context, batch: int):
         """n tokens for a text segment, each take the best of the options' drafts (rerank.py)
@@ -271,7 +275,7 @@ class UDEPipeline:
         if drafts <= 1:
             return self._audio_tokens(seg, raw, prefix, ctx, batch)
         rows = None if prefix is None else prefix.repeat_interleave(drafts, dim=0)
-        tokens = self._audio_tokens(seg, raw, rows, ctx, batch * drafts)
+        tokens = self._audio_tokens(seg, raw, rows, ctx, batch * drafts, share=drafts)
         ctx.progress("choosing among drafts", 0.0)
         heard = None
         if self.config.vq.beat_dims:
@@ -284,8 +288,10 @@ class UDEPipeline:
         gains = np.array([-np.inf if g is None else g for g in gains]).reshape(batch, drafts)
         return tokens[np.arange(batch) * drafts + gains.argmax(1)]
 
-    def _audio_tokens(self, seg: Segment, raw: np.ndarray, prefix, ctx: _Context, batch: int):
-        """The authors' sliding window over raw features (N, 438), see the module docstring."""
+    def _audio_tokens(self, seg: Segment, raw: np.ndarray, prefix, ctx: _Context, batch: int, share: int = 1):
+        """The authors' sliding window over raw features (N, 438), see the module docstring.
+        Each `share` rows in turn (a take's music drafts) share their noise, so the condition's
+        keys, the most of a music window's cost, are computed once for them."""
         import torch
 
         from ..conditions.audio import BEAT_COLUMN
@@ -309,7 +315,8 @@ class UDEPipeline:
         if utt.cfg.beat_features:
             column = torch.from_numpy(np.ascontiguousarray(raw[: n * per, BEAT_COLUMN], dtype=np.float32))
             beats = beat_slots(torch.cat([column.new_zeros(p * per), column])[None], per)
-        z = utt.draw_noise(batch, ctx.generator)
+        takes = batch // share
+        z = utt.draw_noise(takes, ctx.generator).repeat_interleave(share, dim=0)
         kw = self._sample_kw(ctx)
         cond_kw = self._audio_prompt(seg, batch, ctx.options.prompt_weight)
         kw.update(cond_kw)
@@ -328,7 +335,13 @@ class UDEPipeline:
         with torch.inference_mode():
             first = min(win, slots)
             cond, skw = encode(0, first)
-            tokens = utt.sample(*cond, first - p, prefix=prefix, z=z, use_cache=not self.recompute, **skw)
+            if share > 1 and not self.recompute:
+                keys, cond_mask = utt.condition_cache(*(t[:takes] for t in cond), z[::share],
+                                                      **self._rows(cond_kw, takes, 1))
+                tokens = utt.sample_after(self._shared(keys, share), cond_mask.repeat_interleave(share, dim=0),
+                                          first - p, prefix=prefix, slots=skw["slots"], **self._sample_kw(ctx))
+            else:
+                tokens = utt.sample(*cond, first - p, prefix=prefix, z=z, use_cache=not self.recompute, **skw)
             hop = ctx.options.audio_hop or cfg.audio_hop
             # After the first window, each window samples its last `hop` slots after the
             # tokens already inside it, the way the first window samples all of its own.
@@ -352,13 +365,12 @@ class UDEPipeline:
                 part = steps[c0:c0 + chunk]
                 windows = torch.stack([audio[(s + h - win) * per:(s + h) * per] for s, h in part])
                 glob, seq, mask = mate(windows, None, "audio")
-                rep = lambda t: t.repeat_interleave(batch, dim=0)  # noqa: E731  window-major, then samples
-                reps = {k: (v.repeat(len(part), 1) if k == "prompt" else
-                            tuple(t.repeat(len(part), 1, 1) for t in v) if k == "retrieved" else v)
-                        for k, v in cond_kw.items()}
-                caches, cond_mask = utt.condition_cache(rep(glob), rep(seq), rep(mask), z.repeat(len(part), 1),
-                                                        **reps)
-                music = rep(torch.cat([music_slots(seq[j:j + 1], s + h - win) for j, (s, h) in enumerate(part)]))
+                rep = lambda t: t.repeat_interleave(takes, dim=0)  # noqa: E731  window-major, then takes
+                caches, cond_mask = utt.condition_cache(rep(glob), rep(seq), rep(mask), z[::share].repeat(len(part), 1),
+                                                        **self._rows(cond_kw, takes, len(part)))
+                caches, cond_mask = self._shared(caches, share), cond_mask.repeat_interleave(share, dim=0)
+                music = torch.cat([music_slots(seq[j:j + 1], s + h - win) for j, (s, h) in enumerate(part)])
+                music = music.repeat_interleave(batch, dim=0)
                 for j, (s, h) in enumerate(part):
                     ctx.check()
                     ctx.progress("sampling tokens", (s - p) / n)
@@ -368,6 +380,18 @@ class UDEPipeline:
                                            **self._sample_kw(ctx))
                     tokens = torch.cat([tokens, out[:, win - h:]], dim=1)
         return tokens[:, p:]
+
+    @staticmethod
+    def _rows(cond_kw: dict, rows: int, windows: int) -> dict:
+        """A music prompt's keywords (every row alike) for `rows` rows, for each of `windows` windows."""
+        return {k: (v[:rows].repeat(windows, 1) if k == "prompt" else
+                    tuple(t[:rows].repeat(windows, 1, 1) for t in v) if k == "retrieved" else v)
+                for k, v in cond_kw.items()}
+
+    @staticmethod
+    def _shared(caches, share: int):
+        """Condition keys of each row for the `share` rows that follow it."""
+        return caches if share == 1 else [tuple(t.repeat_interleave(share, dim=0) for t in c) for c in caches]
 
     def _audio_prompt(self, seg: Segment, batch: int, weight: float) -> dict:
         """UTT keywords for a music segment's prompt: its MATE text vector and retrieval."""

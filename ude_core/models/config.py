@@ -135,8 +135,8 @@ class UDEConfig:
     # Text segments: drafts drawn per take, the one moving most like the retrieved clips kept
     # (inference/rerank.py); 1 draws one. Needs utt.retrieval.
     drafts: int = 1
-    # Music segments: drafts drawn per take, the one whose motion keeps the music's beat best
-    # beyond chance (motion/beats.py, beat_gain) kept; 1 draws one.
+    # Music segments without beat sync: drafts drawn per take, the one whose motion keeps the
+    # music's beat best beyond chance (motion/beats.py, beat_gain) kept; 1 draws one.
     music_drafts: int = 1
     audio_dim: int = 438
     audio_fps: int = 60

@@ -26,8 +26,9 @@ decoder that hears the beats (vq.py) is given them there, as at generation. With
 `--music-token-noise` sets that rate for the music windows on their own. With
 `--hold-music`, music windows without a prompt also learn the --init bundle's own output
 (hold.py). With `--beat-reward`, music steps also draw each window themselves and reward
-the draws that keep the beat (beat_reward.py); --hold-music then also holds those draws
-near the --init bundle.
+the draws that keep the beat (beat_reward.py); with `--beat-draws` the beat loss is taken
+on those draws instead of on teacher-forced windows; --hold-music then also holds the
+draws near the --init bundle.
 """
 
 from __future__ import annotations
