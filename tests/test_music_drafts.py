@@ -74,6 +74,22 @@ def test_the_pipeline_keeps_the_draft_that_keeps_the_beat(tmp_path, pulse_song, 
         pipe.generate(seg, Options(music_drafts=0))
 
 
+def test_drafts_of_a_prompted_music_segment_share_its_condition(tmp_path, pulse_song):
+    """With a prompt (its MATE vector and retrieved clips in the condition), the drafts
+    drawn with shared keys are those the reference path draws recomputing every row."""
+    from test_utt_additions import bundle_with_additions
+    from ude_core.inference.job import Options, Segment
+    from ude_core.inference.pipeline import UDEPipeline
+
+    pipe = UDEPipeline.load(bundle_with_additions(tmp_path / "m"))
+    seg = [Segment("audio", path=str(pulse_song(10.0)), prompt="a happy person dances")]  # two windows
+    opts = Options(cleanup=False, beat_sync=False, samples=2, music_drafts=2, audio_hop=10)
+    fast = pipe.generate(seg, opts)
+    pipe.recompute = True
+    slow = pipe.generate(seg, opts)
+    assert all(np.array_equal(a.tokens, b.tokens) for a, b in zip(fast, slow))
+
+
 def test_the_models_music_drafts_serve_only_without_beat_sync(tmp_path, pulse_song):
     import dataclasses
 
