@@ -69,7 +69,8 @@ def test_the_pipeline_keeps_the_draft_that_keeps_the_beat(tmp_path, pulse_song, 
     assert torch.equal(drafts[1], rows) and all(np.array_equal(a.tokens, b.tokens) for a, b in zip(again, picked))
     want = music_beats(features_from_file(str(song)))
     assert len(want) >= 4 and all(np.array_equal(b, want[:len(b)]) for b in seen)
-    assert picked[0].provenance["resolved"]["music_drafts"] == 3 and plain[0].provenance["resolved"]["music_drafts"] == 1
+    assert picked[0].provenance["resolved"]["music_drafts"] == 3
+    assert plain[0].provenance["resolved"]["music_drafts"] == 1
     with pytest.raises(UDEError, match="music_drafts must be between 1 and 16"):
         pipe.generate(seg, Options(music_drafts=0))
 
@@ -100,7 +101,10 @@ def test_the_models_music_drafts_serve_only_without_beat_sync(tmp_path, pulse_so
 
     pipe = UDEPipeline.load(init_bundle(tmp_path / "m", dataclasses.replace(tiny_config(), music_drafts=3)))
     seg = [Segment("audio", path=str(pulse_song(4.0)))]
-    drafts = lambda **kw: pipe.generate(seg, Options(cleanup=False, **kw))[0].provenance["resolved"]["music_drafts"]  # noqa: E731
+
+    def drafts(**kw):
+        return pipe.generate(seg, Options(cleanup=False, **kw))[0].provenance["resolved"]["music_drafts"]
+
     assert drafts() == 1 and drafts(beat_sync=False) == 3  # the sync would put any draft on the beats
     assert drafts(music_drafts=2) == 2 and drafts(beat_sync=False, music_drafts=1) == 1
 

@@ -13,7 +13,8 @@ COLUMNS = {
     "vq": ["loss", "rec", "vel", "codebook", "commit", "foot_contact", "foot_vel", "speed", "usage", "perplexity",
            "restarted", "val_loss", "val_rec", "val_usage", "val_foot_contact"],
     "utt": ["loss", "ce_text", "acc_text", "ce_audio", "acc_audio", "adv_g", "adv_d", "beat", "beat_ratio",
-            "beat_ratio_real", "hold", "reward", "reward_pg", "reward_kl", "val_ce_text", "val_acc_text", "val_ce_audio", "val_acc_audio"],
+            "beat_ratio_real", "hold", "reward", "reward_pg", "reward_kl", "val_ce_text", "val_acc_text",
+            "val_ce_audio", "val_acc_audio"],
     "dmd": ["loss", "foot_contact", "foot_vel", "val_loss"],
 }
 

@@ -467,7 +467,8 @@ class UTTStage:
         out = {}
         if self.reward > 0:
             with torch.no_grad():
-                joints = joints_from_features(self.vq.decode(drawn, take_rows(heard, rep)) * self.norm[1] + self.norm[0])
+                motion = self.vq.decode(drawn, take_rows(heard, rep)) * self.norm[1] + self.norm[0]
+                joints = joints_from_features(motion)
             rewards = []
             for i, (ci, start, k) in enumerate(spans[int(r)] for r in rep):
                 beats = run.ds.window_beats(run.ds.clips[ci], start, k * cfg.downsample)
