@@ -82,3 +82,17 @@ def test_frames_past_the_window_do_not_count():
     a, _ = beat_ratio(torch.from_numpy(glide(speed).joints()).float()[None], beats, valid)
     b, _ = beat_ratio(torch.from_numpy(glide(wild).joints()).float()[None], beats, valid)
     assert a.item() == pytest.approx(b.item(), abs=1e-5) and a.item() < 0.6
+
+
+def test_the_loss_ratio_is_the_run_time_beat_dip():
+    """beat_ratio (differentiable, training) and beats.beat_dip (numpy, music drafts and
+    music_check) are one measure: the same number on the same motion and beats."""
+    from ude_core.motion.beats import beat_dip
+
+    rng = np.random.default_rng(0)
+    j = np.cumsum(rng.normal(0, 0.01, (T, 24, 3)), axis=0)
+    beats = torch.zeros(1, T, dtype=torch.bool)
+    beats[0, BEATS] = True
+    ratio, scored = beat_ratio(torch.from_numpy(j)[None], beats, torch.ones_like(beats))
+    assert bool(scored[0])
+    assert float(ratio[0]) == pytest.approx(beat_dip(j, 20.0, BEATS * 3.0), rel=1e-6)

@@ -91,7 +91,7 @@ def test_drafts_of_a_prompted_music_segment_share_its_condition(tmp_path, pulse_
     assert all(np.array_equal(a.tokens, b.tokens) for a, b in zip(fast, slow))
 
 
-def test_the_models_music_drafts_serve_only_without_beat_sync(tmp_path, pulse_song):
+def test_the_models_music_drafts_serve_only_without_beat_sync(tmp_path, pulse_song, monkeypatch):
     import dataclasses
 
     from test_train import tiny_config
@@ -102,8 +102,14 @@ def test_the_models_music_drafts_serve_only_without_beat_sync(tmp_path, pulse_so
     pipe = UDEPipeline.load(init_bundle(tmp_path / "m", dataclasses.replace(tiny_config(), music_drafts=3)))
     seg = [Segment("audio", path=str(pulse_song(4.0)))]
 
+    rows, draw = [], UDEPipeline._audio_tokens
+    monkeypatch.setattr(UDEPipeline, "_audio_tokens", lambda self, *a, **k: rows.append(a[-1]) or draw(self, *a, **k))
+
     def drafts(**kw):
-        return pipe.generate(seg, Options(cleanup=False, **kw))[0].provenance["resolved"]["music_drafts"]
+        rows.clear()
+        said = pipe.generate(seg, Options(cleanup=False, **kw))[0].provenance["resolved"]["music_drafts"]
+        assert rows == [said]  # as many rows drawn for the one take as the record says
+        return said
 
     assert drafts() == 1 and drafts(beat_sync=False) == 3  # the sync would put any draft on the beats
     assert drafts(music_drafts=2) == 2 and drafts(beat_sync=False, music_drafts=1) == 1

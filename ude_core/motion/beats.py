@@ -24,7 +24,9 @@ BAS_SIGMA = 3.0  # frames, at the rate the score is computed at
 BEAT_SMOOTHING_SIGMA = 5.0  # frames
 BAS_FPS = 60  # the music features' rate; the AIST++/Bailando score is defined at 60 fps
 DIP_FPS = 20  # beat_dip's rate: the motion's own
-DIP_NEAR = 3  # frames either side of a beat (0.15 s) that beat_dip compares the beat with
+# frames either side of a beat (0.15 s) that beat_dip compares the beat with: a kinematic
+# beat the BAS counts lies within (training's beat loss takes the same window)
+DIP_NEAR = 3
 
 
 def check_joints(joints) -> np.ndarray:

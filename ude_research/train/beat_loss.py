@@ -19,8 +19,9 @@ as bound to the beat as the motion it learns from, not to stop dead on every bea
 
 from __future__ import annotations
 
+from ude_core.motion.beats import DIP_NEAR as NEAR_BEAT  # the run-time beat dip's window, differentiable here
+
 MIN_BEATS = 2  # a window with fewer beats (a song's quiet end) says nothing of the beat
-NEAR_BEAT = 3  # frames either side of a beat (0.15 s at 20 fps): a kinematic beat BAS counts lies within
 
 
 def frame_speed(joints):
